@@ -1,0 +1,1 @@
+"""ns-export subcommands of IPENS and the ns-export / ipens-export command."""

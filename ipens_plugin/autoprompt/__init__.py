@@ -1,0 +1,1 @@
+"""YOLOv11-seg auto-prompts through onnxruntime (positive-negative-positive points)."""

@@ -1,0 +1,1 @@
+"""Radiance fields of IPENS (the CPU-practical lite field; nerfacto stays nerfstudio's)."""

@@ -1,0 +1,1 @@
+"""Capture rig data processor: RealSense or video in, posed metric nerfstudio dataset out."""

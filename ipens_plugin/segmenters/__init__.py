@@ -1,0 +1,1 @@
+"""2D segmenters behind one interface: frames + prompts -> per-frame label masks."""

@@ -1,0 +1,1 @@
+"""Procedural rice and wheat capture scenes with ground truth (CONTRACTS §6)."""

@@ -1,0 +1,1 @@
+"""Organ traits from labelled point clouds: preprocessing, meshing, volume, leaf length and width."""

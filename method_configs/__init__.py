@@ -1,0 +1,1 @@
+"""Method specifications registered with nerfstudio: ipens and ipens-lite."""
