@@ -1,0 +1,424 @@
+"""Instance export files (CONTRACTS §4): write and read labelled point clouds.
+
+`OUT/instances.ply` keeps the radiance-field colours of every point (it is the
+plant as captured, with an `instance` and a `score` field per point); the
+per-target files `OUT/instances/<id>_<label>.ply` and the `color` entries of
+`OUT/instances.json` carry each target's own instance colour from
+`instance_color`, so that loading the folder in a viewer shows the organs apart.
+
+All coordinates are in the dataset frame and units. PLY I/O is plain numpy: a
+binary little-endian writer, and a reader for binary (either endianness) and
+ASCII vertex data as written by Open3D, trimesh, CloudCompare and this module.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import json
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ipens_plugin.atomic import atomic_write_bytes
+
+DEFAULT_UNITS = "unit"
+"""Unit name when nothing says otherwise (CONTRACTS §1)."""
+UNKNOWN_LABEL = "unknown"
+"""Label of an instance whose label no file names (e.g. a bare CloudCompare scalar field)."""
+
+INSTANCE_FIELD_NAMES = (
+    "instance",
+    "scalar_instance",
+    "instance_id",
+    "scalar_instance_id",
+    "label",
+    "scalar_label",
+    "class",
+    "scalar_class",
+)
+"""Accepted names of the per-point instance field, in order of preference (compared case-insensitively)."""
+SCORE_FIELD_NAMES = ("score", "scalar_score")
+
+_PLY_TYPES: Dict[str, str] = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_NP_TO_PLY: Dict[str, str] = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
+                              "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+
+
+class PlyError(ValueError):
+    """A PLY file or folder that cannot be read as a labelled point cloud; the message names the file."""
+
+
+class LabelledCloud(NamedTuple):
+    """A labelled point cloud in dataset frame and units; unpacks as the 6-tuple of `read_labelled_cloud`."""
+
+    points: np.ndarray
+    """[N, 3] float64 positions."""
+    colors: np.ndarray
+    """[N, 3] uint8 colours."""
+    instance: np.ndarray
+    """[N] int32 instance id, 0 = none."""
+    score: np.ndarray
+    """[N] float32 score (1 where the file has none)."""
+    labels_by_id: Dict[int, str]
+    """Label of each instance id present (or listed in instances.json)."""
+    units: str
+
+
+def instance_color(instance_id: int) -> Tuple[int, int, int]:
+    """A distinct, saturated colour per id (golden-ratio hue steps); id 0 (no target) is grey."""
+    if int(instance_id) <= 0:
+        return (128, 128, 128)
+    hue = (0.07 + 0.6180339887498949 * int(instance_id)) % 1.0
+    value = 0.95 if int(instance_id) % 2 else 0.75
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.85, value)
+    return (int(round(r * 255)), int(round(g * 255)), int(round(b * 255)))
+
+
+def safe_label(label: str) -> str:
+    """The label as it appears in a file name: runs of anything but letters, digits, '-' become '-'."""
+    cleaned = re.sub(r"[^A-Za-z0-9\-]+", "-", str(label)).strip("-")
+    return cleaned or UNKNOWN_LABEL
+
+
+# ---------------------------------------------------------------------------------------------
+# Generic vertex-only PLY
+# ---------------------------------------------------------------------------------------------
+
+
+def write_ply_vertices(path: Path, fields: Sequence[Tuple[str, np.ndarray]]) -> None:
+    """Write a binary little-endian PLY with one `vertex` element; each field is (name, [N] array).
+
+    The array dtypes decide the PLY types (float32, uint8, int32, ...). Written atomically.
+    """
+    if not fields:
+        raise ValueError("write_ply_vertices needs at least one field")
+    n = len(fields[0][1])
+    dtype = []
+    for name, arr in fields:
+        arr = np.asarray(arr)
+        if arr.ndim != 1 or len(arr) != n:
+            raise ValueError(f"field {name!r} has shape {arr.shape}, expected ({n},)")
+        code = arr.dtype.newbyteorder("<").str.lstrip("<>|=")
+        if code not in _NP_TO_PLY:
+            raise ValueError(f"field {name!r} has unsupported dtype {arr.dtype}")
+        dtype.append((name, "<" + code))
+    record = np.empty(n, dtype=dtype)
+    for name, arr in fields:
+        record[name] = arr
+    header = ["ply", "format binary_little_endian 1.0", "comment written by ipens_plugin.plyio",
+              f"element vertex {n}"]
+    header += [f"property {_NP_TO_PLY[np.dtype(t).str.lstrip('<>|=')]} {name}" for name, t in dtype]
+    header.append("end_header")
+    atomic_write_bytes(Path(path), ("\n".join(header) + "\n").encode("ascii") + record.tobytes())
+
+
+def read_ply_vertices(path: Path) -> Dict[str, np.ndarray]:
+    """Read the `vertex` element of a PLY file (binary or ASCII) as {property name: [N] array}.
+
+    Other elements (faces, edges) are skipped. List properties on the vertex element are refused.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise PlyError(f"{path}: cannot read ({err.strerror})") from err
+    if not data.startswith(b"ply"):
+        raise PlyError(f"{path}: not a PLY file")
+    end = data.find(b"end_header")
+    if end < 0:
+        raise PlyError(f"{path}: PLY header has no end_header")
+    body_start = data.find(b"\n", end) + 1
+    header_lines = data[:end].decode("ascii", errors="replace").splitlines()
+    fmt = None
+    elements: List[Tuple[str, int, List[Tuple[str, ...]]]] = []
+    for line in header_lines:
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] == "element":
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[0] == "property":
+            if not elements:
+                raise PlyError(f"{path}: property before any element")
+            elements[-1][2].append(tuple(parts[1:]))
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise PlyError(f"{path}: unsupported PLY format {fmt!r}")
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise PlyError(f"{path}: PLY has no vertex element")
+    for name, _, props in elements:
+        for p in props:
+            if p[0] != "list" and p[0] not in _PLY_TYPES:
+                raise PlyError(f"{path}: element {name} has unknown property type {p[0]!r}")
+    if fmt == "ascii":
+        return _read_ascii_vertices(path, data[body_start:], elements)
+    order = "<" if fmt == "binary_little_endian" else ">"
+    offset = body_start
+    for name, count, props in elements:
+        if name == "vertex":
+            if any(p[0] == "list" for p in props):
+                raise PlyError(f"{path}: vertex element has list properties")
+            dtype = np.dtype([(p[-1], order + _PLY_TYPES[p[0]]) for p in props])
+            needed = dtype.itemsize * count
+            if len(data) - offset < needed:
+                raise PlyError(f"{path}: truncated PLY ({len(data) - offset} bytes of vertex data, need {needed})")
+            record = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+            return {p[-1]: record[p[-1]].astype(record.dtype[p[-1]].newbyteorder("=")) for p in props}
+        offset = _skip_binary_element(data, offset, count, props, order, path)
+    raise PlyError(f"{path}: PLY has no vertex element")  # unreachable: checked above
+
+
+def _skip_binary_element(data: bytes, offset: int, count: int, props: List[Tuple[str, ...]], order: str,
+                         path: Path) -> int:
+    """Byte offset after a binary element that precedes the vertex element (rare; list props walked row by row)."""
+    if not any(p[0] == "list" for p in props):
+        return offset + count * sum(np.dtype(_PLY_TYPES[p[0]]).itemsize for p in props)
+    for _ in range(count):
+        for p in props:
+            if p[0] == "list":
+                count_dt = np.dtype(order + _PLY_TYPES[p[1]])
+                k = int(np.frombuffer(data, dtype=count_dt, count=1, offset=offset)[0])
+                offset += count_dt.itemsize + k * np.dtype(_PLY_TYPES[p[2]]).itemsize
+            else:
+                offset += np.dtype(_PLY_TYPES[p[0]]).itemsize
+            if offset > len(data):
+                raise PlyError(f"{path}: truncated PLY")
+    return offset
+
+
+def _read_ascii_vertices(path: Path, body: bytes, elements: List[Tuple[str, int, List[Tuple[str, ...]]]]
+                         ) -> Dict[str, np.ndarray]:
+    lines = body.decode("ascii", errors="replace").splitlines()
+    row = 0
+    for name, count, props in elements:
+        if name == "vertex":
+            if any(p[0] == "list" for p in props):
+                raise PlyError(f"{path}: vertex element has list properties")
+            rows = lines[row: row + count]
+            if len(rows) < count:
+                raise PlyError(f"{path}: truncated ASCII PLY")
+            table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64).reshape(count, len(props))
+            return {p[-1]: table[:, i].astype(_PLY_TYPES[p[0]]) for i, p in enumerate(props)}
+        row += count
+    raise PlyError(f"{path}: PLY has no vertex element")
+
+
+# ---------------------------------------------------------------------------------------------
+# CONTRACTS §4
+# ---------------------------------------------------------------------------------------------
+
+
+def _labelled_fields(points: np.ndarray, colors: np.ndarray, instance: np.ndarray, score: np.ndarray
+                     ) -> List[Tuple[str, np.ndarray]]:
+    return [("x", points[:, 0].astype(np.float32)), ("y", points[:, 1].astype(np.float32)),
+            ("z", points[:, 2].astype(np.float32)), ("red", colors[:, 0].astype(np.uint8)),
+            ("green", colors[:, 1].astype(np.uint8)), ("blue", colors[:, 2].astype(np.uint8)),
+            ("instance", instance.astype(np.int32)), ("score", score.astype(np.float32))]
+
+
+def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarray, instance: np.ndarray,
+                    score: np.ndarray, targets: Sequence[Dict], units: str, overwrite: bool = False) -> Path:
+    """Write an instance export (CONTRACTS §4) into `out_dir`, atomically, and return `out_dir`.
+
+    points_xyz: [N, 3] dataset frame and units; colors_rgb: [N, 3] uint8 radiance colours (kept
+    in instances.ply); instance: [N] int32, 0 = none; score: [N] float32; targets: [{"id", "label"}].
+    Everything is written to a temporary folder beside `out_dir` and renamed into place. An existing
+    non-empty `out_dir` is refused unless `overwrite`, in which case it is replaced whole.
+    """
+    out_dir = Path(out_dir)
+    points = np.asarray(points_xyz, dtype=np.float64)
+    colors = np.asarray(colors_rgb)
+    inst = np.asarray(instance)
+    sc = np.asarray(score, dtype=np.float32)
+    n = len(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_xyz has shape {points.shape}, expected (N, 3)")
+    if colors.shape != (n, 3):
+        raise ValueError(f"colors_rgb has shape {colors.shape}, expected ({n}, 3)")
+    if inst.shape != (n,) or sc.shape != (n,):
+        raise ValueError(f"instance {inst.shape} and score {sc.shape} must both have shape ({n},)")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points_xyz contains NaN or infinite values")
+    if colors.dtype != np.uint8 and (colors.min(initial=0) < 0 or colors.max(initial=0) > 255):
+        raise ValueError("colors_rgb must be uint8 (0..255)")
+    inst = inst.astype(np.int32)
+    ids: List[int] = []
+    labels: List[str] = []
+    for t in targets:
+        tid, label = int(t["id"]), str(t["label"])
+        if tid <= 0:
+            raise ValueError(f"target id {tid} must be a positive integer")
+        if tid in ids:
+            raise ValueError(f"duplicate target id {tid}")
+        ids.append(tid)
+        labels.append(label)
+    stray = np.setdiff1d(np.unique(inst), np.array([0] + ids, dtype=np.int32))
+    if len(stray):
+        raise ValueError(f"instance ids {stray.tolist()} are not among the targets {ids}")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir} exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out_dir} exists and is not empty; pass overwrite=True to replace it")
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    try:
+        write_ply_vertices(tmp / "instances.ply", _labelled_fields(points, colors, inst, sc))
+        (tmp / "instances").mkdir()
+        entries = []
+        for tid, label in zip(ids, labels):
+            sel = inst == tid
+            k = int(sel.sum())
+            color = instance_color(tid)
+            write_ply_vertices(tmp / "instances" / f"{tid}_{safe_label(label)}.ply",
+                               _labelled_fields(points[sel], np.tile(np.array(color, np.uint8), (k, 1)),
+                                                inst[sel], sc[sel]))
+            entries.append({"id": tid, "label": label, "n_points": k, "color": list(color)})
+        (tmp / "instances.json").write_text(json.dumps({"units": str(units), "targets": entries}, indent=2) + "\n")
+        _swap_dir_into_place(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir
+
+
+def _swap_dir_into_place(tmp: Path, out_dir: Path) -> None:
+    """Rename `tmp` to `out_dir`; an existing `out_dir` is moved aside first and deleted after."""
+    if not out_dir.exists():
+        os.rename(tmp, out_dir)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=out_dir.parent))
+    old.rmdir()
+    os.rename(out_dir, old)
+    try:
+        os.rename(tmp, out_dir)
+    except OSError:
+        os.rename(old, out_dir)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _find_field(fields: Dict[str, np.ndarray], candidates: Sequence[str]) -> Optional[str]:
+    lower = {k.lower(): k for k in fields}
+    for c in candidates:
+        if c in lower:
+            return lower[c]
+    return None
+
+
+def _fields_to_arrays(path: Path, fields: Dict[str, np.ndarray]
+                      ) -> Tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray], Optional[np.ndarray]]:
+    """(points, colors or None, instance or None, score or None) from a vertex field dict."""
+    for axis in "xyz":
+        if axis not in fields:
+            raise PlyError(f"{path}: vertex element has no {axis!r} property")
+    points = np.stack([fields["x"], fields["y"], fields["z"]], axis=1).astype(np.float64)
+    colors = None
+    for names in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
+        if all(n in fields for n in names):
+            rgb = np.stack([fields[n] for n in names], axis=1)
+            if np.issubdtype(rgb.dtype, np.floating) and rgb.size and rgb.max() <= 1.0:
+                rgb = rgb * 255.0
+            colors = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+            break
+    inst_name = _find_field(fields, INSTANCE_FIELD_NAMES)
+    instance = None
+    if inst_name is not None:
+        raw = fields[inst_name].astype(np.float64)
+        if not np.all(np.isfinite(raw)):
+            raise PlyError(f"{path}: instance field {inst_name!r} has NaN values")
+        instance = np.round(raw).astype(np.int32)
+        if instance.size and instance.min() < 0:
+            raise PlyError(f"{path}: instance field {inst_name!r} has negative ids")
+    score_name = _find_field(fields, SCORE_FIELD_NAMES)
+    score = fields[score_name].astype(np.float32) if score_name is not None else None
+    return points, colors, instance, score
+
+
+def _read_json_meta(path: Path) -> Tuple[Dict[int, str], Optional[str]]:
+    try:
+        meta = json.loads(path.read_text())
+        labels = {int(t["id"]): str(t["label"]) for t in meta.get("targets", [])}
+        units = meta.get("units")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        raise PlyError(f"{path}: not an instances.json ({err})") from err
+    return labels, (str(units) if units is not None else None)
+
+
+_PER_INSTANCE_NAME = re.compile(r"^(\d+)_(.+)\.ply$", re.IGNORECASE)
+
+
+def read_labelled_cloud(path: Path) -> LabelledCloud:
+    """Read a labelled cloud: an instances.ply (with instances.json beside it, if any), an export
+    folder holding instances.ply, a folder of per-instance `<id>_<label>.ply` files, or a
+    CloudCompare-style PLY whose scalar field (`scalar_instance`, `instance`, `label`, ...; float or
+    int, rounded) holds instance ids. Labels and units come from instances.json where present.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise PlyError(f"{path}: no such file or folder")
+    if path.is_dir():
+        if (path / "instances.ply").is_file():
+            return read_labelled_cloud(path / "instances.ply")
+        return _read_instance_folder(path)
+    fields = read_ply_vertices(path)
+    points, colors, instance, score = _fields_to_arrays(path, fields)
+    if instance is None:
+        raise PlyError(f"{path}: no instance field (looked for {', '.join(INSTANCE_FIELD_NAMES)}, any case)")
+    n = len(points)
+    labels: Dict[int, str] = {}
+    units: Optional[str] = None
+    for meta in (path.with_suffix(".json"), path.parent / "instances.json"):
+        if meta.is_file():
+            labels, units = _read_json_meta(meta)
+            break
+    name_match = _PER_INSTANCE_NAME.match(path.name)
+    for i in np.unique(instance):
+        if i > 0 and int(i) not in labels:
+            own_file = name_match is not None and int(name_match.group(1)) == int(i)
+            labels[int(i)] = name_match.group(2) if own_file else UNKNOWN_LABEL
+    return LabelledCloud(points, colors if colors is not None else np.full((n, 3), 160, np.uint8), instance,
+                         score if score is not None else np.ones(n, np.float32), labels, units or DEFAULT_UNITS)
+
+
+def _read_instance_folder(folder: Path) -> LabelledCloud:
+    files = sorted(p for p in folder.iterdir() if p.is_file() and _PER_INSTANCE_NAME.match(p.name))
+    if not files:
+        raise PlyError(f"{folder}: no instances.ply and no <id>_<label>.ply files")
+    json_labels: Dict[int, str] = {}
+    units: Optional[str] = None
+    for meta in (folder / "instances.json", folder.parent / "instances.json"):
+        if meta.is_file():
+            json_labels, units = _read_json_meta(meta)
+            break
+    parts_p, parts_c, parts_i, parts_s = [], [], [], []
+    labels: Dict[int, str] = {}
+    for f in files:
+        m = _PER_INSTANCE_NAME.match(f.name)
+        assert m is not None
+        tid = int(m.group(1))
+        if tid <= 0:
+            raise PlyError(f"{f}: instance id must be positive")
+        if tid in labels:
+            raise PlyError(f"{f}: instance id {tid} appears in more than one file")
+        labels[tid] = json_labels.get(tid, m.group(2))
+        points, colors, _, score = _fields_to_arrays(f, read_ply_vertices(f))
+        k = len(points)
+        parts_p.append(points)
+        parts_c.append(colors if colors is not None else np.tile(np.array(instance_color(tid), np.uint8), (k, 1)))
+        parts_i.append(np.full(k, tid, np.int32))
+        parts_s.append(score if score is not None else np.ones(k, np.float32))
+    return LabelledCloud(np.concatenate(parts_p), np.concatenate(parts_c), np.concatenate(parts_i),
+                         np.concatenate(parts_s), labels, units or DEFAULT_UNITS)
