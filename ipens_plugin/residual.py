@@ -1,0 +1,98 @@
+"""Residual handling (paper Algorithm 1): close then open a binarised mask.
+
+Closing (dilate, then erode) fills holes and bridges small breaks inside a target;
+opening (erode, then dilate) then removes specks the segmenter left in the background.
+Both use a k x k ones kernel (k = 5 in the paper). All arrays are in pixels of the
+image they came from; nothing is resized here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict
+
+import cv2
+import numpy as np
+
+DEFAULT_KERNEL_SIZE = 5
+
+
+def _kernel(kernel_size: int) -> np.ndarray:
+    if not isinstance(kernel_size, (int, np.integer)) or kernel_size < 1:
+        raise ValueError(f"residual: kernel_size must be a positive integer, got {kernel_size!r}")
+    return np.ones((int(kernel_size), int(kernel_size)), dtype=np.uint8)
+
+
+def residual_binary(mask: np.ndarray, kernel_size: int = DEFAULT_KERNEL_SIZE) -> np.ndarray:
+    """Algorithm 1 on one mask: binarise (> 0), close, then open with a k x k ones kernel.
+
+    Args:
+        mask: [H, W] array of any numeric dtype; every value > 0 is foreground.
+        kernel_size: side of the square structuring element, in pixels.
+
+    Returns:
+        [H, W] bool mask.
+    """
+    if mask.ndim != 2:
+        raise ValueError(f"residual: expected an [H, W] mask, got shape {mask.shape}")
+    kernel = _kernel(kernel_size)
+    binary = np.where(mask > 0, 255, 0).astype(np.uint8)
+    # cv2's default border for morphology is neutral (erosion sees +inf, dilation -inf
+    # outside the image), so a target touching the image edge is not eaten from outside.
+    closed = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
+    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, kernel)
+    return opened > 0
+
+
+def residual_labels(labels: np.ndarray, kernel_size: int = DEFAULT_KERNEL_SIZE) -> np.ndarray:
+    """Algorithm 1 on a label image, one target id at a time.
+
+    Each id's mask is closed and opened on its own. Where the results of several ids
+    claim one pixel, the pixel keeps its original id if that id is among the claimants
+    (a target's own pixels are never given to a neighbour whose closing bridged over
+    them); otherwise the smallest claiming id wins, so the result does not depend on
+    dictionary or processing order.
+
+    Args:
+        labels: [H, W] integer label image, 0 = none of the targets.
+        kernel_size: side of the square structuring element, in pixels.
+
+    Returns:
+        [H, W] label image of the same dtype.
+    """
+    if labels.ndim != 2:
+        raise ValueError(f"residual: expected an [H, W] label image, got shape {labels.shape}")
+    if not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"residual: expected an integer label image, got dtype {labels.dtype}")
+    out = np.zeros_like(labels)
+    ids = [int(v) for v in np.unique(labels) if v != 0]
+    # Ascending ids: a later (larger) id only takes a pixel that is still free or that
+    # it originally owned, which is exactly the rule in the docstring.
+    for target_id in ids:
+        claimed = residual_binary(labels == target_id, kernel_size)
+        take = claimed & ((out == 0) | (labels == target_id))
+        out[take] = target_id
+    return out
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """Whether and how callers apply residual handling (on by default, as in the paper)."""
+
+    enabled: bool = True
+    kernel_size: int = DEFAULT_KERNEL_SIZE
+
+    def __post_init__(self) -> None:
+        _kernel(self.kernel_size)
+
+    def apply(self, labels: np.ndarray) -> np.ndarray:
+        """The label image after residual handling (unchanged when disabled)."""
+        return residual_labels(labels, self.kernel_size) if self.enabled else labels
+
+    def apply_all(self, frame_labels: Dict[int, np.ndarray]) -> Dict[int, np.ndarray]:
+        """`apply` on every frame of a FrameLabels dict."""
+        return {index: self.apply(labels) for index, labels in frame_labels.items()}
+
+    def cache_key(self) -> str:
+        """Settings that change the output, for the mask cache."""
+        return f"residual(k={self.kernel_size})" if self.enabled else "residual(off)"

@@ -1,0 +1,108 @@
+"""Precomputed label images as a segmenter (CONTRACTS §3).
+
+`DIR/<image file stem>.png`: single-channel uint8 or uint16 PNG, same size as the
+image, pixel value = target id, 0 = none of the targets. A frame without a file is left
+out of the result (no information, not "all background").
+
+Ids in a file that are not targets of the prompts file are an error by default: such
+a folder most likely belongs to another prompts file or numbering, and silently
+training on it would give wrong instances. `unknown_ids="drop"` instead sets them to 0
+with one warning per run (useful with ground-truth folders that label more organs
+than were prompted).
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Dict, List, Literal, Union
+
+import cv2
+import numpy as np
+
+from ipens_plugin.prompts import PromptSet
+from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
+from ipens_plugin.segmenters.frames import frame_size_wh, frame_stems
+
+
+class MasksError(ValueError):
+    """A masks folder that does not follow CONTRACTS §3; the message names the file."""
+
+
+def read_label_png(path: Path) -> np.ndarray:
+    """One CONTRACTS §3 label image as [H, W] uint16 (checks channels and dtype, not size)."""
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if data is None:
+        raise MasksError(f"masks: cannot read {path} as an image")
+    if data.ndim != 2:
+        raise MasksError(
+            f"masks: {path} has {data.shape[2]} channels; expected a single-channel (grayscale) "
+            "uint8 or uint16 PNG whose pixel value is the target id"
+        )
+    if data.dtype not in (np.uint8, np.uint16):
+        raise MasksError(f"masks: {path} has dtype {data.dtype}; expected uint8 or uint16")
+    return data.astype(np.uint16, copy=False)
+
+
+class PrecomputedMasksSegmenter(Segmenter):
+    """Reads per-frame label images from a folder instead of segmenting."""
+
+    name = "masks"
+
+    def __init__(self, masks_dir: Union[Path, str], unknown_ids: Literal["error", "drop"] = "error") -> None:
+        if unknown_ids not in ("error", "drop"):
+            raise ValueError(f"masks: unknown_ids must be 'error' or 'drop', got {unknown_ids!r}")
+        self.masks_dir = Path(masks_dir)
+        self.unknown_ids = unknown_ids
+
+    def cache_key(self) -> str:
+        # The files' contents matter; the mask cache fingerprints the dataset, not this
+        # folder, so name the folder and every file's size and mtime here.
+        entries = []
+        if self.masks_dir.is_dir():
+            for path in sorted(self.masks_dir.glob("*.png")):
+                stat = path.stat()
+                entries.append(f"{path.name}:{stat.st_size}:{stat.st_mtime_ns}")
+        return f"masks({self.masks_dir.resolve()};unknown_ids={self.unknown_ids};{','.join(entries)})"
+
+    def segment(self, frames: FrameSource, prompts: PromptSet) -> FrameLabels:
+        if not self.masks_dir.is_dir():
+            raise MasksError(f"masks: folder {self.masks_dir} does not exist")
+        stems = frame_stems([frames.file_path(i) for i in range(len(frames))])
+        targets = set(prompts.ids)
+        result: FrameLabels = {}
+        unknown: Dict[int, List[str]] = {}
+        for index, stem in enumerate(stems):
+            path = self.masks_dir / f"{stem}.png"
+            if not path.is_file():
+                continue
+            labels = read_label_png(path)
+            width, height = frame_size_wh(frames, index)
+            if labels.shape != (height, width):
+                raise MasksError(
+                    f"masks: {path} is {labels.shape[1]}x{labels.shape[0]} px but its image "
+                    f"{frames.file_path(index)} is {width}x{height}; masks must be in original resolution"
+                )
+            present = {int(v) for v in np.unique(labels) if v != 0}
+            extra = sorted(present - targets)
+            if extra:
+                if self.unknown_ids == "error":
+                    raise MasksError(
+                        f"masks: {path} holds ids {extra} that are not targets of the prompts "
+                        f"(targets: {sorted(targets)}); fix the folder or the prompts, or drop them "
+                        "with unknown_ids='drop'"
+                    )
+                for v in extra:
+                    unknown.setdefault(v, []).append(path.name)
+                labels = np.where(np.isin(labels, extra), 0, labels).astype(np.uint16)
+            result[index] = labels
+        if not result:
+            example = f"{stems[0]}.png" if stems else "<image stem>.png"
+            raise MasksError(
+                f"masks: {self.masks_dir} holds no mask for any of the {len(stems)} frames "
+                f"(expected files named after the images, e.g. {example})"
+            )
+        if unknown:
+            summary = ", ".join(f"{v} (in {len(files)} files, e.g. {files[0]})" for v, files in sorted(unknown.items()))
+            warnings.warn(f"masks: ids not among the prompt targets were set to 0: {summary}", stacklevel=2)
+        return result
