@@ -1,0 +1,94 @@
+"""`ipens-rig`: record a RealSense orbit (`capture`) and turn a recording into a posed dataset (`process`)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+import tyro
+from tqdm import tqdm
+from typing_extensions import Annotated
+
+from ipens_plugin.rig.errors import RigError
+from ipens_plugin.rig.process import ProcessOptions, process
+
+
+@dataclass
+class Capture:
+    """Record colour (and depth) from a connected RealSense camera to a .bag file."""
+
+    out: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="OUT")]
+    """The .bag file to write."""
+    seconds: float = 20.0
+    fps: int = 30
+    width: int = 1280
+    height: int = 720
+    depth: bool = True
+    """Record the depth stream too (gives metric scale in `process`)."""
+    serial: Optional[str] = None
+    """Serial number of the camera to use when several are connected."""
+    overwrite: bool = False
+
+    def run(self) -> None:
+        from ipens_plugin.rig.realsense import record_bag
+
+        out = self.out if self.out.suffix == ".bag" else self.out.with_suffix(".bag")
+        if out.exists() and not self.overwrite:
+            raise RigError(f"{out} exists; pass --overwrite to replace it")
+        if self.seconds <= 0:
+            raise RigError(f"--seconds must be positive, got {self.seconds}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        partial = out.with_name(f".{out.name}.partial")
+        with tqdm(total=int(self.seconds * self.fps), desc="recording", unit="frame") as bar:
+            try:
+                n = record_bag(partial, self.seconds, self.fps, self.width, self.height, self.depth, self.serial, bar.update)
+            except BaseException:
+                partial.unlink(missing_ok=True)
+                raise
+        partial.replace(out)
+        print(f"recorded {n} framesets ({self.width}x{self.height} @ {self.fps} fps{', depth' if self.depth else ''}) to {out}")
+
+
+@dataclass
+class Process:
+    """Key frames, structure from motion and metric scale: a .bag, video or image folder to a nerfstudio dataset."""
+
+    input: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="INPUT")]
+    """A RealSense .bag, a video file or a folder of images."""
+    out: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="OUT")]
+    """The dataset folder to write (transforms.json, images/)."""
+    options: Annotated[ProcessOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=ProcessOptions)
+
+    def run(self) -> None:
+        t = time.perf_counter()
+        report = process(self.input, self.out, self.options)
+        for note in report.notes:
+            print(f"note: {note}")
+        radius = "" if report.orbit_radius is None else f", orbit radius {report.orbit_radius:.4g} {report.units}"
+        print(
+            f"wrote {report.out}: {report.n_registered}/{report.n_keyframes} key frames registered, "
+            f"scale from {report.scale_source}, units {report.units}{radius} ({time.perf_counter() - t:.1f} s)"
+        )
+
+
+Command = Union[
+    Annotated[Capture, tyro.conf.subcommand("capture")],
+    Annotated[Process, tyro.conf.subcommand("process")],
+]
+
+
+def main(argv: Optional[list] = None) -> int:
+    command = tyro.cli(Command, args=argv, description=__doc__)
+    try:
+        command.run()
+    except RigError as exc:
+        print(f"ipens-rig: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def entrypoint() -> None:
+    sys.exit(main())

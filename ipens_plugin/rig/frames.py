@@ -1,0 +1,217 @@
+"""Frame sources (video file, image folder, RealSense .bag) and key-frame selection with blur rejection.
+
+Key frames are taken at a target rate: time is cut into windows of 1/fps seconds and the
+sharpest frame of each window is kept (sharpness = variance of the Laplacian). A kept frame
+that is still much blurrier than the key frames around it (motion blur during a jerk of the
+arm, a focus hunt) is dropped as well.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, List, Optional
+
+import cv2
+import numpy as np
+
+from ipens_plugin.rig.errors import RigError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
+SHARPNESS_MAX_WIDTH_PX = 640
+"""Sharpness is measured on a copy at most this wide: cheaper, and less sensitive to sensor noise."""
+
+
+@dataclass
+class RawFrame:
+    """One decoded frame of a source."""
+
+    index: int
+    """0-based position in the source."""
+    time_s: Optional[float]
+    """Seconds since the first frame; None for an image folder without a known rate."""
+    bgr: np.ndarray
+    """[H, W, 3] uint8, OpenCV channel order."""
+    depth_m: Optional[np.ndarray] = None
+    """[H, W] float32 metres, aligned to the colour image; 0 = no depth. Only from a .bag."""
+
+
+@dataclass
+class ColourIntrinsics:
+    """Factory intrinsics of the colour stream of a .bag, in pixels of the colour image."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    model: str
+    coeffs: List[float]
+
+
+@dataclass
+class FrameSource:
+    """An opened input: what it is, its rate if known, and a way to iterate its frames once."""
+
+    kind: str
+    """"bag", "video" or "images"."""
+    path: Path
+    fps: Optional[float]
+    n_frames: Optional[int]
+    frames: Callable[[], Iterator[RawFrame]] = field(repr=False)
+    intrinsics: Optional[ColourIntrinsics] = None
+    has_depth: bool = False
+
+
+def sharpness(bgr: np.ndarray) -> float:
+    """Variance of the Laplacian of the grey image (higher = sharper), on a copy at most 640 px wide."""
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+    if grey.shape[1] > SHARPNESS_MAX_WIDTH_PX:
+        f = SHARPNESS_MAX_WIDTH_PX / grey.shape[1]
+        grey = cv2.resize(grey, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+    return float(cv2.Laplacian(grey, cv2.CV_64F).var())
+
+
+def open_video(path: Path) -> FrameSource:
+    """A video file through cv2.VideoCapture; fails now (not mid-way) if it cannot be decoded."""
+    cap = cv2.VideoCapture(str(path))
+    ok, first = cap.read() if cap.isOpened() else (False, None)
+    fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    cap.release()
+    if not ok or first is None:
+        raise RigError(f"cannot read video {path}: OpenCV could not decode a frame")
+    if not np.isfinite(fps) or fps <= 0:
+        raise RigError(f"video {path} reports no frame rate; extract its frames to a folder and pass --source-fps")
+
+    def frames() -> Iterator[RawFrame]:
+        cap = cv2.VideoCapture(str(path))
+        k = 0
+        try:
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                yield RawFrame(index=k, time_s=k / fps, bgr=bgr)
+                k += 1
+        finally:
+            cap.release()
+
+    return FrameSource(kind="video", path=path, fps=fps, n_frames=count or None, frames=frames)
+
+
+def open_image_folder(path: Path, source_fps: Optional[float]) -> FrameSource:
+    """The images of a folder in name order; `source_fps` (if known) lets key frames be taken at a rate."""
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    if not files:
+        raise RigError(f"image folder {path} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+
+    def frames() -> Iterator[RawFrame]:
+        shape = None
+        for k, file in enumerate(files):
+            bgr = cv2.imread(str(file), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise RigError(f"cannot read image {file}")
+            if shape is not None and bgr.shape != shape:
+                raise RigError(f"image {file} is {bgr.shape[1]}x{bgr.shape[0]}, the others {shape[1]}x{shape[0]}: one camera, one size")
+            shape = bgr.shape
+            yield RawFrame(index=k, time_s=None if source_fps is None else k / source_fps, bgr=bgr)
+
+    return FrameSource(kind="images", path=path, fps=source_fps, n_frames=len(files), frames=frames)
+
+
+def open_source(path: Path, source_fps: Optional[float] = None) -> FrameSource:
+    """Open a .bag, a video file or an image folder by what `path` is."""
+    path = Path(path)
+    if not path.exists():
+        raise RigError(f"input {path} does not exist")
+    if path.is_dir():
+        return open_image_folder(path, source_fps)
+    if path.suffix.lower() == ".bag":
+        from ipens_plugin.rig.realsense import open_bag
+
+        return open_bag(path)
+    source = open_video(path)
+    if source_fps is not None:
+        source.fps = source_fps
+    return source
+
+
+@dataclass
+class KeyFrame:
+    """A selected frame, written to disk."""
+
+    source_index: int
+    window: int
+    sharpness: float
+    image_path: Path
+    depth_path: Optional[Path] = None
+
+
+def window_of(frame: RawFrame, target_fps: float) -> int:
+    """Sampling window of a frame: floor(t * fps) with a small tolerance; each image its own window without a time."""
+    if frame.time_s is None:
+        return frame.index
+    return int(np.floor(frame.time_s * target_fps + 1e-6))
+
+
+def select_keyframes(
+    frames: Iterator[RawFrame],
+    target_fps: float,
+    work_dir: Path,
+    min_relative_sharpness: float = 0.35,
+    neighbours: int = 2,
+    progress: Optional[Callable[[], None]] = None,
+) -> List[KeyFrame]:
+    """Keep the sharpest frame of each 1/target_fps window, then drop blurred outliers.
+
+    Streams: only the best frame of the current window is held in memory. Frames go to
+    `work_dir` as PNG (colour) and .npy (depth, metres). A key frame is dropped if its
+    sharpness is below `min_relative_sharpness` times the median sharpness of the
+    `neighbours` key frames on each side.
+    """
+    if target_fps <= 0:
+        raise RigError(f"--fps must be positive, got {target_fps}")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    kept: List[KeyFrame] = []
+    best: Optional[RawFrame] = None
+    best_score, best_window = -1.0, None
+
+    def flush() -> None:
+        if best is None:
+            return
+        name = f"key_{len(kept):05d}"
+        image_path = work_dir / f"{name}.png"
+        if not cv2.imwrite(str(image_path), best.bgr):
+            raise RigError(f"cannot write {image_path}")
+        depth_path = None
+        if best.depth_m is not None:
+            depth_path = work_dir / f"{name}.npy"
+            np.save(depth_path, best.depth_m.astype(np.float32))
+        kept.append(KeyFrame(best.index, int(best_window), best_score, image_path, depth_path))
+
+    for frame in frames:
+        if progress is not None:
+            progress()
+        win = window_of(frame, target_fps)
+        if win != best_window:
+            flush()
+            best, best_score, best_window = None, -1.0, win
+        score = sharpness(frame.bgr)
+        if score > best_score:
+            best, best_score = frame, score
+    flush()
+
+    scores = np.array([k.sharpness for k in kept])
+    result = []
+    for i, key in enumerate(kept):
+        around = np.r_[scores[max(0, i - neighbours) : i], scores[i + 1 : i + 1 + neighbours]]
+        if len(around) and key.sharpness < min_relative_sharpness * float(np.median(around)):
+            key.image_path.unlink()
+            if key.depth_path is not None:
+                key.depth_path.unlink()
+            continue
+        result.append(key)
+    return result
