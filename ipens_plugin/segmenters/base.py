@@ -37,6 +37,8 @@ class Segmenter(ABC):
     """Frames + prompts -> per-frame label images."""
 
     name: str = "segmenter"
+    depends_on_field: bool = False
+    """True when the masks depend on the trained radiance field (then the cache is keyed by it too)."""
 
     @abstractmethod
     def segment(self, frames: FrameSource, prompts: PromptSet) -> FrameLabels:

@@ -1,0 +1,53 @@
+"""Work-arounds that let stock nerfstudio 1.1.x run offline, on a CPU and on torch >= 2.6.
+
+Each one is small and named for the problem it solves, so it can be dropped when
+nerfstudio fixes the problem upstream.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Iterator
+
+import torch
+from torch import nn
+
+
+def default_device_type() -> str:
+    """'cuda' where a CUDA device exists, else 'cpu' (nerfstudio's default is always 'cuda')."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def allow_nerfstudio_checkpoints() -> None:
+    """Let `torch.load(..., weights_only=True)` (the default since torch 2.6) read nerfstudio checkpoints.
+
+    nerfstudio 1.1 calls `torch.load(path, map_location="cpu")` in the trainer,
+    `ns-viewer` and `ns-export`. Its checkpoints hold tensors, plain containers and the
+    numpy scalars some optimisers and schedulers store; registering those numpy types
+    as safe keeps the secure loader on instead of turning it off.
+    """
+    import numpy as np
+
+    safe = [np.dtype, np.ndarray, np.core.multiarray.scalar, np.core.multiarray._reconstruct]
+    safe += [type(np.dtype(name)) for name in ("float32", "float64", "int32", "int64", "bool")]
+    torch.serialization.add_safe_globals(safe)
+
+
+class UnavailableLPIPS(nn.Module):
+    """Stands in for torchmetrics' LPIPS, whose AlexNet weights would be downloaded at start-up."""
+
+    def forward(self, *_: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(float("nan"))
+
+
+@contextlib.contextmanager
+def no_lpips_download() -> Iterator[None]:
+    """Build nerfacto without fetching AlexNet weights: LPIPS becomes unavailable (NaN, dropped from metrics)."""
+    import nerfstudio.models.nerfacto as nerfacto_module
+
+    original = nerfacto_module.LearnedPerceptualImagePatchSimilarity
+    nerfacto_module.LearnedPerceptualImagePatchSimilarity = UnavailableLPIPS  # type: ignore[misc]
+    try:
+        yield
+    finally:
+        nerfacto_module.LearnedPerceptualImagePatchSimilarity = original  # type: ignore[misc]

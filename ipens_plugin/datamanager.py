@@ -1,0 +1,93 @@
+"""IPENSDataManager: nerfstudio's rays plus the cached 2D masks of every training frame.
+
+Masks arrive as label images keyed by dataset frame index (transforms.json order), with
+target ids as values. Here they become per-training-image channel maps at the training
+images' resolution (1..N = channel of a target, 0 = none, -1 = no information), served
+per ray in `batch["mask_labels"]` and per camera for lifting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple, Type
+
+import cv2
+import numpy as np
+import torch
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
+from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+from torch import Tensor
+
+from ipens_plugin.segmenters.base import FrameLabels
+
+NO_INFORMATION = -1
+
+
+@dataclass
+class IPENSDataManagerConfig(VanillaDataManagerConfig):
+    """A ray datamanager that also serves per-ray 2D mask labels."""
+
+    _target: Type = field(default_factory=lambda: IPENSDataManager)
+    dataparser: NerfstudioDataParserConfig = field(default_factory=NerfstudioDataParserConfig)
+
+
+def channel_map(labels: np.ndarray, target_ids: Sequence[int], size_hw: Tuple[int, int]) -> np.ndarray:
+    """Target-id label image -> channel map (1..N by position in `target_ids`, 0 otherwise) at `size_hw`."""
+    lookup = {int(t): k + 1 for k, t in enumerate(target_ids)}
+    channels = np.zeros(labels.shape, dtype=np.int16)
+    for tid, k in lookup.items():
+        channels[labels == tid] = k
+    if channels.shape != tuple(size_hw):
+        channels = cv2.resize(channels, (size_hw[1], size_hw[0]), interpolation=cv2.INTER_NEAREST)
+    return channels
+
+
+class IPENSDataManager(VanillaDataManager):
+    """VanillaDataManager + `mask_labels` per ray once masks are attached."""
+
+    config: IPENSDataManagerConfig
+
+    def setup_train(self) -> None:
+        super().setup_train()
+        self.train_masks: Optional[Tensor] = None
+
+    @property
+    def data_dir(self) -> Path:
+        return Path(self.config.data or self.config.dataparser.data)
+
+    def train_frame_indices(self) -> List[int]:
+        """Dataset frame index (transforms.json order) of each training image, matched by file name."""
+        from ipens_plugin.dataset import load_dataset_frames
+
+        frames = load_dataset_frames(self.data_dir)
+        by_path = {(self.data_dir / p).resolve(): i for i, p in enumerate(frames.file_paths)}
+        return [by_path[Path(f).resolve()] for f in self.train_dataset.image_filenames]
+
+    def attach_masks(self, labels: FrameLabels, target_ids: Sequence[int]) -> None:
+        """Turn per-frame label images into channel maps of the training images."""
+        cameras = self.train_dataset.cameras
+        maps = []
+        for image_index, frame_index in enumerate(self.train_frame_indices()):
+            size_hw = (int(cameras.height[image_index]), int(cameras.width[image_index]))
+            if frame_index in labels:
+                maps.append(channel_map(labels[frame_index], target_ids, size_hw))
+            else:
+                maps.append(np.full(size_hw, NO_INFORMATION, dtype=np.int16))
+        self.train_masks = torch.from_numpy(np.stack(maps)).to(self.device)
+
+    def camera_labels(self, image_index: int) -> Tensor:
+        """[H, W] channel map of training image `image_index` (all -1 before masks are attached)."""
+        if self.train_masks is None:
+            cameras = self.train_dataset.cameras
+            shape = (int(cameras.height[image_index]), int(cameras.width[image_index]))
+            return torch.full(shape, NO_INFORMATION, dtype=torch.int16, device=self.device)
+        return self.train_masks[image_index]
+
+    def next_train(self, step: int) -> Tuple[RayBundle, Dict]:
+        ray_bundle, batch = super().next_train(step)
+        if self.train_masks is not None:
+            indices = batch["indices"].to(self.train_masks.device).long()
+            batch["mask_labels"] = self.train_masks[indices[:, 0], indices[:, 1], indices[:, 2]]
+        return ray_bundle, batch

@@ -1,0 +1,89 @@
+"""IPENSModel: nerfacto's radiance field plus the N-channel mask grid.
+
+The radiance field is nerfstudio's nerfacto (the paper's choice); `ipens-lite` only
+configures it for a CPU. The model adds:
+- `mask_grid`, saved in the checkpoint, filled by lifting (see `lifting.py`);
+- `sample_weights`, the no-grad density pass lifting and export need (no colour MLP);
+- per-ray mask outputs `ipens_masks` [R, N] and `ipens_instances` (an RGB view of the
+  instances in their colours) whenever the grid is filled and the model is not training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Tuple, Type
+
+import torch
+from nerfstudio.cameras.rays import RayBundle, RaySamples
+from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from torch import Tensor
+
+from ipens_plugin.compat import no_lpips_download
+from ipens_plugin.lifting import assign_instances, render_masks
+from ipens_plugin.mask_grid import MaskGrid
+from ipens_plugin.palette import instance_colors
+
+
+@dataclass
+class IPENSModelConfig(NerfactoModelConfig):
+    """nerfacto plus the mask grid."""
+
+    _target: Type = field(default_factory=lambda: IPENSModel)
+    mask_grid_resolution: int = 128
+    """Voxels per side of the N-channel mask grid."""
+    mask_score_threshold: float = 0.0
+    """A point or ray belongs to the best-scoring target only if that score exceeds this."""
+
+
+class IPENSModel(NerfactoModel):
+    """nerfacto with an N-channel mask grid."""
+
+    config: IPENSModelConfig
+
+    def populate_modules(self) -> None:
+        with no_lpips_download():
+            super().populate_modules()
+        self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.scene_box.aabb)
+        self._captured: Optional[Tuple[Tensor, RaySamples]] = None
+        self.renderer_expected_depth.register_forward_hook(self._capture_final_samples, with_kwargs=True)
+
+    def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
+        """Keep the weights nerfacto renders with, so masks reuse them instead of a second pass."""
+        if not self.training and not self.mask_grid.is_empty:
+            self._captured = (kwargs["weights"], kwargs["ray_samples"])
+
+    @torch.no_grad()
+    def sample_weights(self, ray_bundle: RayBundle) -> Tuple[Tensor, Tensor]:
+        """Sample positions [R, S, 3] (training frame) and their rendering weights [R, S]; density only."""
+        ray_samples, _, _ = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        density, _ = self.field.get_density(ray_samples)
+        weights = ray_samples.get_weights(density)
+        return ray_samples.frustums.get_positions(), weights[..., 0]
+
+    def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        outputs = super().get_outputs(ray_bundle)
+        if self._captured is not None:
+            weights, ray_samples = self._captured
+            self._captured = None
+            masks = render_masks(
+                self.mask_grid.scores, self.mask_grid.aabb, ray_samples.frustums.get_positions(), weights[..., 0]
+            )
+            outputs["ipens_masks"] = masks
+            outputs["ipens_instances"] = self.instance_rgb(outputs["rgb"], masks)
+        return outputs
+
+    def instance_rgb(self, rgb: Tensor, masks: Tensor) -> Tensor:
+        """Each ray in its instance's colour over a dimmed render; rays of no target stay dimmed."""
+        instance, _ = assign_instances(masks, self.config.mask_score_threshold)
+        palette = torch.as_tensor(
+            instance_colors([0] + self.mask_grid.target_ids), dtype=rgb.dtype, device=rgb.device
+        ) / 255.0
+        coloured = palette[instance]
+        assigned = (instance > 0)[:, None].to(rgb.dtype)
+        return assigned * (0.75 * coloured + 0.25 * rgb) + (1 - assigned) * 0.35 * rgb
+
+    def get_image_metrics_and_images(self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]):
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if "lpips" in metrics and metrics["lpips"] != metrics["lpips"]:
+            del metrics["lpips"]
+        return metrics, images

@@ -1,0 +1,69 @@
+"""IPENSTrainer: nerfstudio's trainer, plus "segment and lift once the field is trained".
+
+A fresh run trains the field for `max_num_iterations` and then lifts, before the final
+checkpoint is written, so the grid is saved with it. With `--load-dir` of a run whose
+field is already trained, it only segments and lifts, then saves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Type
+
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+from nerfstudio.engine.trainer import Trainer, TrainerConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from ipens_plugin.pipeline import IPENSPipeline
+
+
+@dataclass
+class IPENSTrainerConfig(TrainerConfig):
+    """TrainerConfig whose trainer lifts the masks when the field is trained."""
+
+    _target: Type = field(default_factory=lambda: IPENSTrainer)
+
+
+class IPENSTrainer(Trainer):
+    """Trains the radiance field, then runs the IPENS stage once."""
+
+    config: IPENSTrainerConfig
+    pipeline: IPENSPipeline
+
+    def setup(self, test_mode: str = "val") -> None:
+        super().setup(test_mode=test_mode)
+        self.callbacks.append(
+            TrainingCallback(
+                where_to_run=[TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                func=self._lift_when_trained,
+            )
+        )
+
+    @property
+    def field_is_trained(self) -> bool:
+        return self._start_step >= self.config.max_num_iterations
+
+    def _lift_when_trained(self, step: int) -> None:
+        if step + 1 >= self.config.max_num_iterations:
+            self._segment_and_lift()
+            self.stop_training = True
+
+    def _segment_and_lift(self) -> None:
+        if self.pipeline.prompts is None:
+            CONSOLE.print("[bold]IPENS[/bold]: no --pipeline.prompts given: radiance field only, nothing to lift")
+            return
+        with self.train_lock:
+            self.pipeline.segment_and_lift()
+
+    def train(self) -> None:
+        if not self.field_is_trained:
+            super().train()
+            return
+        CONSOLE.print(f"[bold]IPENS[/bold]: loaded a trained field (step {self._start_step - 1}); lifting only")
+        self.pipeline.datamanager.train_dataparser_outputs.save_dataparser_transform(
+            self.base_dir / "dataparser_transforms.json"
+        )
+        self._init_viewer_state()
+        self.step = self._start_step - 1
+        self._segment_and_lift()
+        self._after_train()

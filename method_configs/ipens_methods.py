@@ -1,0 +1,124 @@
+"""The `ipens` and `ipens-lite` methods, registered through the `nerfstudio.method_configs` entry point.
+
+- `ipens`: the paper's settings — nerfacto radiance field, 30k steps, for a GPU.
+- `ipens-lite`: the same model and pipeline configured for 2 CPU cores: a small torch hash
+  grid, one proposal network, fewer samples per ray, no per-step evaluation. See
+  docs/cpu.md for the figures behind each choice.
+
+Both pick the device automatically (an explicit `--machine.device-type` still wins) and
+bind the viewer to 127.0.0.1 (`--viewer.websocket-host 0.0.0.0` exposes it).
+"""
+
+from __future__ import annotations
+
+from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
+from nerfstudio.plugins.types import MethodSpecification
+from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+
+from ipens_plugin.compat import allow_nerfstudio_checkpoints, default_device_type
+from ipens_plugin.datamanager import IPENSDataManagerConfig
+from ipens_plugin.model import IPENSModelConfig
+from ipens_plugin.pipeline import IPENSPipelineConfig
+from ipens_plugin.trainer import IPENSTrainerConfig
+
+allow_nerfstudio_checkpoints()
+
+LOCAL_VIEWER_HOST = "127.0.0.1"
+
+
+def _optimizers(max_steps: int, field_lr: float = 1e-2) -> dict:
+    return {
+        "proposal_networks": {
+            "optimizer": AdamOptimizerConfig(lr=field_lr, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=field_lr / 100, max_steps=max_steps),
+        },
+        "fields": {
+            "optimizer": AdamOptimizerConfig(lr=field_lr, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=field_lr / 100, max_steps=max_steps),
+        },
+        "camera_opt": {
+            "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=5000),
+        },
+    }
+
+
+def ipens_trainer_config() -> IPENSTrainerConfig:
+    """The paper's settings: nerfacto, 30k steps, mixed precision on a GPU."""
+    return IPENSTrainerConfig(
+        method_name="ipens",
+        steps_per_eval_batch=500,
+        steps_per_save=2000,
+        max_num_iterations=30000,
+        mixed_precision=True,
+        machine=MachineConfig(device_type=default_device_type()),
+        pipeline=IPENSPipelineConfig(
+            datamanager=IPENSDataManagerConfig(train_num_rays_per_batch=4096, eval_num_rays_per_batch=4096),
+            model=IPENSModelConfig(
+                eval_num_rays_per_chunk=1 << 15,
+                average_init_density=0.01,
+                camera_optimizer=CameraOptimizerConfig(mode="SO3xR3"),
+            ),
+        ),
+        optimizers=_optimizers(max_steps=200000),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 15, websocket_host=LOCAL_VIEWER_HOST),
+        vis="viewer",
+    )
+
+
+LITE_STEPS = 3000
+
+
+def ipens_lite_trainer_config() -> IPENSTrainerConfig:
+    """A CPU-practical preset of the same model: small torch hash grids, few samples, no eval during training."""
+    return IPENSTrainerConfig(
+        method_name="ipens-lite",
+        steps_per_eval_batch=1_000_000,
+        steps_per_eval_image=1_000_000,
+        steps_per_eval_all_images=1_000_000,
+        steps_per_save=1000,
+        max_num_iterations=LITE_STEPS,
+        mixed_precision=False,
+        machine=MachineConfig(device_type=default_device_type()),
+        pipeline=IPENSPipelineConfig(
+            datamanager=IPENSDataManagerConfig(train_num_rays_per_batch=2048, eval_num_rays_per_batch=2048),
+            model=IPENSModelConfig(
+                implementation="torch",
+                num_levels=8,
+                base_res=16,
+                max_res=1024,
+                log2_hashmap_size=15,
+                hidden_dim=32,
+                hidden_dim_color=32,
+                appearance_embed_dim=8,
+                num_proposal_iterations=1,
+                num_proposal_samples_per_ray=(64,),
+                num_nerf_samples_per_ray=24,
+                proposal_net_args_list=[
+                    {"hidden_dim": 16, "log2_hashmap_size": 14, "num_levels": 5, "max_res": 128, "use_linear": False}
+                ],
+                proposal_warmup=1000,
+                proposal_weights_anneal_max_num_iters=500,
+                eval_num_rays_per_chunk=1 << 13,
+                average_init_density=0.01,
+                mask_grid_resolution=96,
+                camera_optimizer=CameraOptimizerConfig(mode="off"),
+            ),
+        ),
+        optimizers=_optimizers(max_steps=LITE_STEPS),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 13, websocket_host=LOCAL_VIEWER_HOST),
+        vis="viewer",
+    )
+
+
+ipens_method = MethodSpecification(
+    config=ipens_trainer_config(),
+    description="IPENS (paper settings): nerfacto + SAM2-prompted multi-target mask lifting; for a GPU.",
+)
+
+ipens_lite_method = MethodSpecification(
+    config=ipens_lite_trainer_config(),
+    description="IPENS on a CPU: a small hash-grid nerfacto that trains in minutes on 2 cores, same pipeline.",
+)
