@@ -1,0 +1,44 @@
+"""From detections on key frames to a prompts file's PromptSet (CONTRACTS §2).
+
+Every detection becomes its own target (ids 1, 2, ... in frame order, then score order)
+labelled with its class name. Detections on different frames are not linked: which leaf on
+frame 30 is which leaf on frame 0 is not something a 2D detector knows, so the same organ
+seen on two key frames gives two targets; merge them by giving one target both prompts.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Dict, List, Optional, Sequence
+
+from ipens_plugin.autoprompt.pnp_points import GridMode, pnp_points
+from ipens_plugin.autoprompt.yolo_onnx import Detection
+from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts
+
+
+def frame_prompt(frame_index: int, det: Detection, grid_size: int, radius: int, grid_mode: GridMode) -> Optional[FramePrompt]:
+    """The positive-negative-positive points and the box of one detection, or None if its mask is empty."""
+    points = pnp_points(det.mask, det.box_px, grid_size=grid_size, radius=radius, grid_mode=grid_mode)
+    if points is None:
+        return None
+    return FramePrompt(
+        frame_index=frame_index, points_px=points.points_px, point_labels=points.labels, box_px=points.box_px
+    )
+
+
+def prompts_from_detections(
+    detections: Dict[int, Sequence[Detection]],
+    class_name: Callable[[int], str],
+    grid_size: int = 3,
+    radius: int = 1,
+    grid_mode: GridMode = "scaled",
+) -> PromptSet:
+    """One target per detection with a non-empty mask; `detections` maps frame index -> detections."""
+    targets: List[TargetPrompts] = []
+    for frame_index in sorted(detections):
+        for det in sorted(detections[frame_index], key=lambda d: -d.score):
+            prompt = frame_prompt(frame_index, det, grid_size, radius, grid_mode)
+            if prompt is None:
+                continue
+            targets.append(TargetPrompts(id=len(targets) + 1, label=class_name(det.class_id), prompts=(prompt,)))
+    return PromptSet(targets=tuple(targets))
+
