@@ -40,7 +40,7 @@ def test_random_tiny_sam2_forward_and_reverse_several_objects(tmp_path):
     assert prompts.key_frames() == [1, 4]
     # frames 0 and 3 are only reached in reverse, 2 and 5 only forward; reverse from 4 is
     # where SAM2's bfloat16 memory used to fail on a CPU
-    segmenter = SAM2Segmenter(TINY, image_size=128, random_init=True, device="cpu")
+    segmenter = SAM2Segmenter(TINY, working_resolution=128, random_init=True, device="cpu")
     assert segmenter.predictor.fill_hole_area == 0  # no CUDA extension here, no per-frame warning
     labels = segmenter.segment(frames, prompts)
     assert sorted(labels) == list(range(N_FRAMES))

@@ -79,7 +79,7 @@ def find_checkpoint(config: str = DEFAULT_CONFIG, checkpoint: Optional[Union[Pat
     raise SAM2CheckpointError(
         f"sam2: no checkpoint for {config} (looked at: {looked}). SAM2 weights are not downloaded "
         f"at run time: place {name} (from the official SAM2 release) in {CHECKPOINT_DIR}/ or point "
-        f"${CHECKPOINT_ENV} or --pipeline.sam2-checkpoint at it. Segmenters that need no checkpoint: "
+        f"${CHECKPOINT_ENV} or --pipeline.sam2.checkpoint at it. Segmenters that need no checkpoint: "
         "'weightfree' (default of the demo) and 'masks' (precomputed label images)."
     )
 
@@ -125,6 +125,11 @@ def float_memory_predictor(**kwargs: Any) -> Any:
     return _float_memory_predictor_class()(**kwargs)
 
 
+def _check_image_size(image_size: int) -> None:
+    if not isinstance(image_size, int) or image_size < 64 or image_size % 32:
+        raise ValueError(f"sam2: working resolution must be a multiple of 32 and >= 64, got {image_size!r}")
+
+
 def build_predictor(
     config: str = DEFAULT_CONFIG,
     checkpoint: Optional[Union[Path, str]] = None,
@@ -147,8 +152,7 @@ def build_predictor(
     ckpt_path = None if random_init else str(find_checkpoint(config, checkpoint))
     overrides = [f"++model._target_={__name__}.{float_memory_predictor.__name__}"]
     if image_size is not None:
-        if image_size < 64 or image_size % 32:
-            raise ValueError(f"sam2: image_size must be a multiple of 32 and >= 64, got {image_size}")
+        _check_image_size(image_size)
         overrides.append(f"++model.image_size={int(image_size)}")
     predictor = build_sam2_video_predictor(
         config, ckpt_path=ckpt_path, device=str(device), hydra_overrides_extra=overrides
@@ -292,7 +296,7 @@ class SAM2Segmenter(Segmenter):
         config: str = DEFAULT_CONFIG,
         checkpoint: Optional[Union[Path, str]] = None,
         device: Optional[str] = None,
-        image_size: Optional[int] = None,
+        working_resolution: Optional[int] = None,
         offload_state_to_cpu: bool = False,
         random_init: bool = False,
     ) -> None:
@@ -302,14 +306,17 @@ class SAM2Segmenter(Segmenter):
             checkpoint: a .pt file; None looks it up (module docstring). The lookup runs
                 here, so a missing checkpoint fails before any heavy work.
             device: torch device; None = "cuda" when available, else "cpu".
-            image_size: working resolution of the model (square, multiple of 32; SAM2's
-                default 1024). Masks are always returned at original pixel size.
+            working_resolution: the model's square input size in pixels (SAM2's
+                `image_size`, default 1024; a multiple of 32). Masks are always returned
+                at original pixel size.
             offload_state_to_cpu: keep SAM2's per-frame memory on the CPU (saves GPU memory).
             random_init: random weights, no checkpoint (plumbing tests only).
         """
         self.config = config
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.image_size = image_size
+        if working_resolution is not None:
+            _check_image_size(working_resolution)
+        self.working_resolution = working_resolution
         self.offload_state_to_cpu = offload_state_to_cpu
         self.random_init = random_init
         self.checkpoint = None if random_init else find_checkpoint(config, checkpoint)
@@ -322,13 +329,13 @@ class SAM2Segmenter(Segmenter):
             stat = Path(self.checkpoint).stat()
             weights = f"{Path(self.checkpoint).resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
         holes = "on" if cuda_extension_available() else "off"
-        return f"sam2({self.config};{weights};image_size={self.image_size or 'default'};fill_holes={holes})"
+        return f"sam2({self.config};{weights};image_size={self.working_resolution or 'default'};fill_holes={holes})"
 
     @property
     def predictor(self) -> Any:
         if self._predictor is None:
             self._predictor = build_predictor(
-                self.config, self.checkpoint, self.device, self.image_size, random_init=self.random_init
+                self.config, self.checkpoint, self.device, self.working_resolution, random_init=self.random_init
             )
         return self._predictor
 
