@@ -1,0 +1,80 @@
+"""Non-repeating procedural noise for the capture booth and the organs.
+
+Structure from motion needs texture that never repeats (a checkerboard registers wrong
+poses), so every surface colour comes from multi-octave value noise: random lattices at
+doubling resolutions, smoothly upsampled and summed with amplitudes that fall slowly
+with frequency (plenty of fine detail for features, large blobs for global structure).
+
+- `fbm_2d(rng, size)`: one [size, size] field in [0, 1] (booth walls, floor, ceiling).
+- `fbm_3d(rng, shape)`: one [X, Y, Z] field in [0, 1], looked up at 3D hit points of the
+  plant and the pot, so the texture lives on the surface, not on the image.
+- `sample_bilinear(image, uv)` and `sample_trilinear(volume, idx)`: vectorised lookups.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence, Tuple
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+
+def _normalise(field: np.ndarray) -> np.ndarray:
+    lo, hi = np.percentile(field, [1.0, 99.0])
+    return np.clip((field - lo) / max(hi - lo, 1e-9), 0.0, 1.0).astype(np.float32)
+
+
+def fbm_2d(rng: np.random.Generator, size: int, base_cells: int = 3, falloff: float = 0.6) -> np.ndarray:
+    """[size, size] float32 in [0, 1]: value noise with octaves from `base_cells` up to ~size/2 cells."""
+    total = np.zeros((size, size), dtype=np.float32)
+    cells, amplitude = base_cells, 1.0
+    while cells <= size // 2:
+        lattice = rng.random((cells + 1, cells + 1)).astype(np.float32)
+        total += amplitude * cv2.resize(lattice, (size, size), interpolation=cv2.INTER_CUBIC)
+        cells *= 2
+        amplitude *= falloff
+    return _normalise(total)
+
+
+def fbm_3d(
+    rng: np.random.Generator, shape: Sequence[int], base_cells: int = 4, falloff: float = 0.65
+) -> np.ndarray:
+    """[X, Y, Z] float32 in [0, 1]: 3D value noise with octaves from `base_cells` up to ~shape/2 cells."""
+    shape = tuple(int(s) for s in shape)
+    total = np.zeros(shape, dtype=np.float32)
+    cells, amplitude = base_cells, 1.0
+    while cells <= min(shape) // 2:
+        lattice = rng.random((cells + 1,) * 3).astype(np.float32)
+        zoom = [s / (cells + 1) for s in shape]
+        up = ndimage.zoom(lattice, zoom, order=1, mode="nearest", grid_mode=True)
+        total += amplitude * up[: shape[0], : shape[1], : shape[2]]
+        cells *= 2
+        amplitude *= falloff
+    return _normalise(total)
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of `image` [H, W, C] at `uv` [N, 2] in [0, 1] (u along W, v along H)."""
+    h, w = image.shape[:2]
+    x = np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)
+    y = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
+    x0 = np.minimum(x.astype(np.int64), w - 2)
+    y0 = np.minimum(y.astype(np.int64), h - 2)
+    fx = (x - x0)[:, None].astype(np.float32)
+    fy = (y - y0)[:, None].astype(np.float32)
+    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def sample_trilinear(volume: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Trilinear lookup of `volume` [X, Y, Z] at world `points` [N, 3] mapped from box [lo, hi]."""
+    scale = (np.asarray(volume.shape) - 1) / (np.asarray(hi) - np.asarray(lo))
+    idx = (points - np.asarray(lo)) * scale
+    return ndimage.map_coordinates(volume, idx.T, order=1, mode="nearest").astype(np.float32)
+
+
+def box_bounds(points: np.ndarray, margin: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounds of `points` [N, 3] grown by `margin` on every side."""
+    return points.min(axis=0) - margin, points.max(axis=0) + margin
