@@ -1,0 +1,205 @@
+"""Leaf sheet: a midrib chart, the ARAP flattening (cotangent weights) and the leaf width.
+
+Chart (the ARAP initialisation, in place of LSCM or a PCA projection, because it already unrolls a
+drooping, twisted blade): u = arc length of the point's foot on the midrib, v = offset along the
+blade's local across-direction (the main direction of the cross-section, orthogonal to the
+midrib tangent, with a consistent sign along the leaf).
+
+ARAP (Liu et al. 2008, local/global): each triangle t has its own isometric 2D coordinates x^t;
+the energy sum_t sum_(i,j) w_ij ||(u_i - u_j) - R_t (x_i - x_j)||^2 with cotangent weights is
+minimised by alternating the best rotation R_t per triangle (SVD) and one sparse linear solve of
+the cotangent Laplacian for all u (one vertex pinned per connected component).
+
+Width (paper s2-s4): PCA direction w of the flat coordinates, n cross-sections perpendicular to w
+across its range; each section's width is the extent of the mesh edges it cuts (exact linear
+interpolation on the mesh), and the leaf width is the widest section. `width` takes the widest
+of the section profile after a 3-section running median (one noisy section does not set it);
+`width_max_raw` is the paper's plain maximum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Tuple
+
+import numpy as np
+from scipy.ndimage import median_filter
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse.linalg import factorized
+
+from ipens_plugin.traits.length import Centerline
+from ipens_plugin.traits.meshing import check_manifold
+from ipens_plugin.traits.volume import TraitError
+
+
+def midrib_chart(points: np.ndarray, line: Centerline, bin_width: float) -> np.ndarray:
+    """[N, 2] chart (arc length, signed across-offset) of the leaf points around its midrib."""
+    s = line.s
+    offset = points - line.foot
+    # remove the along-midrib component
+    offset = offset - np.einsum("ij,ij->i", offset, line.tangent)[:, None] * line.tangent
+    lo, hi = s.min(), s.max()
+    n_bins = max(1, int(np.ceil((hi - lo) / bin_width)))
+    b = np.minimum(((s - lo) / (hi - lo + 1e-12) * n_bins).astype(np.int64), n_bins - 1)
+    across = np.zeros((n_bins, 3))
+    valid = np.zeros(n_bins, dtype=bool)
+    for k in range(n_bins):
+        sel = offset[b == k]
+        if len(sel) >= 3:
+            _, _, vt = np.linalg.svd(sel - sel.mean(axis=0), full_matrices=False)
+            across[k], valid[k] = vt[0], True
+    if not valid.any():
+        raise TraitError("degenerate shape (no cross-section has three points)")
+    idx = np.flatnonzero(valid)
+    for k in range(n_bins):  # empty bins take the nearest valid direction
+        if not valid[k]:
+            across[k] = across[idx[np.argmin(np.abs(idx - k))]]
+    for k in range(1, n_bins):  # consistent sign along the leaf
+        if across[k] @ across[k - 1] < 0:
+            across[k] = -across[k]
+    v = np.einsum("ij,ij->i", offset, across[b])
+    return np.stack([s - lo, v], axis=1)
+
+
+def _local_frames(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """[F, 3, 2] each triangle laid flat isometrically, counter-clockwise."""
+    p0, p1, p2 = (vertices[faces[:, i]] for i in range(3))
+    e1 = p1 - p0
+    e2 = p2 - p0
+    l1 = np.linalg.norm(e1, axis=1)
+    x_axis = e1 / l1[:, None]
+    x2 = np.einsum("ij,ij->i", e2, x_axis)
+    y2 = np.linalg.norm(e2 - x2[:, None] * x_axis, axis=1)
+    out = np.zeros((len(faces), 3, 2))
+    out[:, 1, 0] = l1
+    out[:, 2, 0] = x2
+    out[:, 2, 1] = y2
+    return out
+
+
+def _cotangents(local: np.ndarray) -> np.ndarray:
+    """[F, 3] cotangent of the angle at each corner (corner k is opposite edge (k+1, k+2))."""
+    cots = np.zeros(local.shape[:2])
+    for k in range(3):
+        a = local[:, (k + 1) % 3] - local[:, k]
+        b = local[:, (k + 2) % 3] - local[:, k]
+        cross = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+        cots[:, k] = np.einsum("ij,ij->i", a, b) / np.maximum(cross, 1e-20)
+    return cots
+
+
+@dataclass(frozen=True)
+class ArapResult:
+    uv: np.ndarray
+    """[N, 2] flat coordinates (dataset units)."""
+    energy: float
+    """Final ARAP energy divided by the mesh's sum of squared edge lengths (0 for a developable sheet)."""
+    iterations: int
+
+
+def arap_flatten(vertices: np.ndarray, faces: np.ndarray, init_uv: np.ndarray, iterations: int = 30,
+                 tol: float = 1e-7) -> ArapResult:
+    """As-rigid-as-possible parameterisation of a triangle mesh, from `init_uv` [N, 2]."""
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    check_manifold(faces)
+    n = len(vertices)
+    local = _local_frames(vertices, faces)
+    if not np.all(np.isfinite(local)) or np.any(local[:, 2, 1] <= 0):
+        raise TraitError("degenerate mesh (zero-area triangles)")
+    # clamp: obtuse triangles give negative cotangents, which can make the Laplacian indefinite
+    cots = np.clip(_cotangents(local), 1e-3, 1e3)
+    # edge (i, j) of corner k: i = k+1, j = k+2, weight cot_k / 2
+    ii = np.concatenate([faces[:, (k + 1) % 3] for k in range(3)])
+    jj = np.concatenate([faces[:, (k + 2) % 3] for k in range(3)])
+    ww = 0.5 * np.concatenate([cots[:, k] for k in range(3)])
+    lap = coo_matrix((np.concatenate([ww, ww, -ww, -ww]),
+                      (np.concatenate([ii, jj, ii, jj]), np.concatenate([ii, jj, jj, ii]))), shape=(n, n)).tocsr()
+    adjacency = coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(n, n))
+    _, comp = connected_components(adjacency, directed=False)
+    used = np.zeros(n, dtype=bool)
+    used[faces.reshape(-1)] = True
+    pinned = np.zeros(n, dtype=bool)
+    for c in np.unique(comp):
+        members = np.flatnonzero((comp == c) & used)
+        pinned[members[0] if len(members) else np.flatnonzero(comp == c)[0]] = True
+    pinned |= ~used
+    free = np.flatnonzero(~pinned)
+    uv = np.asarray(init_uv, np.float64).copy()
+    if len(free) == 0:
+        return ArapResult(uv, 0.0, 0)
+    solve = factorized(lap[free][:, free].tocsc())
+    lap_fp = lap[free][:, np.flatnonzero(pinned)]
+    x_edges = [local[:, (k + 1) % 3] - local[:, (k + 2) % 3] for k in range(3)]  # [F, 2] per corner
+    scale = sum(float((w_k * (x_k ** 2).sum(axis=1)).sum()) for w_k, x_k in zip(cots.T, x_edges))
+    energy_prev = np.inf
+    energy = np.inf
+    it = 0
+    for it in range(1, iterations + 1):
+        # local step: best rotation per triangle
+        cov = np.zeros((len(faces), 2, 2))
+        for k in range(3):
+            du = uv[faces[:, (k + 1) % 3]] - uv[faces[:, (k + 2) % 3]]
+            cov += cots[:, k, None, None] * np.einsum("fi,fj->fij", du, x_edges[k])
+        u_svd, _, vt_svd = np.linalg.svd(cov)
+        rot = u_svd @ vt_svd
+        flip = np.linalg.det(rot) < 0
+        if flip.any():
+            u_svd[flip, :, 1] *= -1
+            rot[flip] = u_svd[flip] @ vt_svd[flip]
+        # global step: L u = b
+        rhs = np.zeros((n, 2))
+        for k in range(3):
+            rx = 0.5 * cots[:, k, None] * np.einsum("fij,fj->fi", rot, x_edges[k])
+            np.add.at(rhs, faces[:, (k + 1) % 3], rx)
+            np.add.at(rhs, faces[:, (k + 2) % 3], -rx)
+        b = rhs[free] - lap_fp @ uv[pinned]
+        uv[free, 0] = solve(b[:, 0])
+        uv[free, 1] = solve(b[:, 1])
+        energy = 0.0
+        for k in range(3):
+            du = uv[faces[:, (k + 1) % 3]] - uv[faces[:, (k + 2) % 3]]
+            res = du - np.einsum("fij,fj->fi", rot, x_edges[k])
+            energy += float((cots[:, k] * (res ** 2).sum(axis=1)).sum())
+        energy /= max(scale, 1e-30)
+        if energy_prev - energy < tol * max(energy_prev, 1e-12) and it > 1:
+            break
+        energy_prev = energy
+    if not np.all(np.isfinite(uv)):
+        raise TraitError("ARAP flattening diverged")
+    return ArapResult(uv, energy, it)
+
+
+def section_widths(uv: np.ndarray, faces: np.ndarray, n_sections: int = 100) -> Tuple[np.ndarray, np.ndarray]:
+    """(positions s_k [n+1], widths W_k [n+1]) of cross-sections perpendicular to the PCA axis of `uv`."""
+    used = np.unique(faces.reshape(-1))
+    centred = uv[used] - uv[used].mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    w = vt[0]
+    w_perp = np.array([-w[1], w[0]])
+    a = uv @ w
+    b = uv @ w_perp
+    edges = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    a0, a1 = a[edges[:, 0]], a[edges[:, 1]]
+    b0, b1 = b[edges[:, 0]], b[edges[:, 1]]
+    s_min, s_max = a[used].min(), a[used].max()
+    positions = s_min + np.arange(n_sections + 1) / n_sections * (s_max - s_min)
+    widths = np.zeros(n_sections + 1)
+    for k, s_k in enumerate(positions):
+        lo, hi = np.minimum(a0, a1), np.maximum(a0, a1)
+        cut = (lo <= s_k) & (hi >= s_k) & (hi > lo)
+        if not cut.any():
+            continue
+        t = (s_k - a0[cut]) / (a1[cut] - a0[cut])
+        bb = b0[cut] + t * (b1[cut] - b0[cut])
+        widths[k] = bb.max() - bb.min()
+    return positions, widths
+
+
+def leaf_width(uv: np.ndarray, faces: np.ndarray, n_sections: int = 100) -> Tuple[float, float]:
+    """(width, width_max_raw): the widest cross-section after a 3-section running median, and the plain maximum."""
+    _, widths = section_widths(uv, faces, n_sections)
+    if widths.max() <= 0:
+        raise TraitError("degenerate shape (flattened leaf has no width)")
+    return float(median_filter(widths, size=3, mode="nearest").max()), float(widths.max())

@@ -1,0 +1,210 @@
+"""Trait rows per organ (rules from the label) and the trait table (CONTRACTS §5).
+
+Rules (label, case-insensitive; a few synonyms accepted):
+- grain, panicle (spike, ear): `volume` (alpha-complex solid), with `volume_voxels` (paper),
+  `volume_hull` (convex hull) and the surface's `area_hull`/`area_repaired`/`area` as extras.
+- leaf (blade): `area`, `length`, `width`, with `area_hull`, `area_repaired`, `area_subdivided`
+  (the paper's three area stages; `area` = `area_subdivided` + the rim correction of
+  RIM_INSET_VOXELS), `length_walk`
+  (paper's greedy walk), `width_max_raw` (paper's plain maximum) and `arap_energy`.
+- stem (culm, tiller): `length`, with `length_walk`.
+- anything else: the generic figures `volume`, `area` (closed surface) and `length` (axis).
+Every figure that cannot be computed is left empty and the `note` column says why.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from typing import Callable, Dict, Iterable, List, Optional
+
+import numpy as np
+
+from ipens_plugin.atomic import atomic_write_text
+from ipens_plugin.traits.leaf import arap_flatten, leaf_width, midrib_chart
+from ipens_plugin.traits.length import centerline, paper_walk_length
+from ipens_plugin.traits.meshing import boundary_length, loop_subdivide, mesh_area, sheet_alpha_mesh
+from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
+                                            project_to_local_planes, voxel_downsample)
+from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
+
+REQUIRED_COLUMNS = ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
+EXTRA_COLUMNS = ["area_hull", "area_repaired", "area_subdivided", "volume_voxels", "volume_hull", "length_walk", "width_max_raw",
+                 "arap_energy", "alpha", "voxel_size", "n_points_used", "note"]
+COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS
+
+_RULES = {"grain": "grain", "grains": "grain", "seed": "grain",
+          "panicle": "panicle", "panicles": "panicle", "spike": "panicle", "ear": "panicle",
+          "leaf": "leaf", "leaves": "leaf", "blade": "leaf",
+          "stem": "stem", "stems": "stem", "culm": "stem", "tiller": "stem"}
+
+MIN_POINTS = {"grain": 20, "panicle": 20, "leaf": 30, "stem": 15, "other": 20}
+RIM_INSET_VOXELS = 1.0 / 3.0
+"""Mean inset of a down-sampled sheet's outermost points from its true rim, in voxel edges (a rim voxel's
+centroid lies inside the edge; measured on flat and curved strips, 0.33 +- 0.02). `area` adds
+perimeter x inset to the subdivided mesh area and `width` adds twice the inset."""
+LEAF_ALPHA_SPACINGS = 2.5
+"""Leaf alpha radius in units of the median point spacing: bridges the sampling gaps, not the rim's notches."""
+
+
+def organ_rule(label: str) -> str:
+    """'grain' | 'panicle' | 'leaf' | 'stem' | 'other' for a target label."""
+    return _RULES.get(str(label).strip().lower(), "other")
+
+
+@dataclass
+class _Row:
+    values: Dict[str, object]
+    notes: List[str]
+
+    def attempt(self, what: str, fn: Callable[[], Dict[str, float]]) -> None:
+        """Run one trait computation; a TraitError leaves its figures empty and adds a note."""
+        try:
+            for key, value in fn().items():
+                if value is None or not np.isfinite(value):
+                    raise TraitError(f"{key} is not finite")
+                self.values[key] = float(value)
+        except TraitError as err:
+            self.notes.append(f"{what}: {err}")
+        except (ValueError, np.linalg.LinAlgError, RuntimeError, MemoryError) as err:
+            self.notes.append(f"{what}: failed ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})")
+
+
+def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, object]) -> Dict[str, float]:
+    solid = alpha_solid(points, spacing)
+    keep["solid"] = solid
+    if solid.note:
+        keep["note"] = solid.note
+    return {"volume": solid.volume, "volume_hull": convex_hull_volume(points), "alpha": solid.alpha,
+            "volume_voxels": volume_voxels(len(points), voxel)}
+
+
+def _solid_area(points: np.ndarray, keep: Dict[str, object]) -> Dict[str, float]:
+    solid = keep.get("solid")
+    if solid is None or len(solid.faces) == 0:
+        raise TraitError("no closed surface")
+    area_hull = mesh_area(points, solid.faces)
+    sub_v, sub_f = loop_subdivide(points, solid.faces, 1)
+    # the boundary of a union of tetrahedra is closed: nothing to fill
+    return {"area_hull": area_hull, "area_repaired": area_hull, "area": mesh_area(sub_v, sub_f)}
+
+
+def _leaf(points: np.ndarray, spacing: float, voxel: float) -> Dict[str, float]:
+    line = centerline(points, spacing)
+    chart = midrib_chart(points, line, bin_width=max(3.0 * spacing, line.length / 100.0))
+    faces_alpha, faces_rep = sheet_alpha_mesh(points, chart, alpha=LEAF_ALPHA_SPACINGS * spacing)
+    out = {"area_hull": mesh_area(points, faces_alpha), "area_repaired": mesh_area(points, faces_rep)}
+    sub_v, sub_f = loop_subdivide(points, faces_rep, 1)
+    out["area_subdivided"] = mesh_area(sub_v, sub_f)
+    rim = RIM_INSET_VOXELS * voxel
+    out["area"] = out["area_subdivided"] + boundary_length(points, faces_rep) * rim
+    arap = arap_flatten(points, faces_rep, chart)
+    width, out["width_max_raw"] = leaf_width(arap.uv, faces_rep)
+    out["width"] = width + 2.0 * rim
+    out["arap_energy"] = arap.energy
+    return out
+
+
+def _length(points: np.ndarray, spacing: float) -> Dict[str, float]:
+    return {"length": centerline(points, spacing).length}
+
+
+def _walk(points: np.ndarray) -> Dict[str, float]:
+    return {"length_walk": paper_walk_length(points)[0]}
+
+
+def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int = 0,
+                   voxel_cm: Optional[float] = None) -> Dict[str, object]:
+    """One trait-table row (dict keyed by COLUMNS; missing figures are absent) for one organ's points [N, 3]."""
+    rule = organ_rule(label)
+    row = _Row(values={"id": int(instance_id), "label": str(label), "units": str(units)}, notes=[])
+    raw, n_bad = finite_points(points)
+    row.values["n_points"] = int(len(np.asarray(points).reshape(-1, 3)))
+    if n_bad:
+        row.notes.append(f"dropped {n_bad} non-finite points")
+    config, unit_note = config_for(rule, units, voxel_cm)
+    if unit_note:
+        row.notes.append(unit_note)
+    row.values["voxel_size"] = config.voxel_size
+    pts = preprocess(raw, config) if len(raw) else raw
+    if rule == "leaf" and len(pts) >= MIN_POINTS[rule]:
+        pts = voxel_downsample(project_to_local_planes(pts), config.voxel_size)
+    row.values["n_points_used"] = int(len(pts))
+    if len(pts) < MIN_POINTS[rule]:
+        row.notes.append(f"too few points after pre-processing ({len(pts)} < {MIN_POINTS[rule]})")
+        row.values["note"] = "; ".join(row.notes)
+        return row.values
+    spacing = mean_spacing(pts)
+    keep: Dict[str, object] = {}
+    if spacing <= 0:
+        row.notes.append("degenerate shape (coincident points)")
+    elif rule in ("grain", "panicle"):
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep))
+        row.attempt("area", lambda: _solid_area(pts, keep))
+    elif rule == "leaf":
+        row.attempt("length", lambda: _length(pts, spacing))
+        row.attempt("length_walk", lambda: _walk(pts))
+        row.attempt("leaf surface", lambda: _leaf(pts, spacing, config.voxel_size))
+    elif rule == "stem":
+        row.attempt("length", lambda: _length(pts, spacing))
+        row.attempt("length_walk", lambda: _walk(pts))
+    else:
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep))
+        row.attempt("area", lambda: _solid_area(pts, keep))
+        row.attempt("length", lambda: _length(pts, spacing))
+    if "note" in keep:
+        row.notes.append(f"volume: {keep['note']}")
+    if rule in ("grain", "panicle", "other") and "volume_voxels" not in row.values:
+        row.values["volume_voxels"] = volume_voxels(len(pts), config.voxel_size)
+    if row.notes:
+        row.values["note"] = "; ".join(row.notes)
+    return row.values
+
+
+def _fmt(value: object) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else f"{value:.6g}"
+    return str(value)
+
+
+def traits_csv_text(rows: Iterable[Dict[str, object]]) -> str:
+    """CSV text with the CONTRACTS §5 columns first, then the extras."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(COLUMNS)
+    for row in rows:
+        writer.writerow([_fmt(row.get(c)) for c in COLUMNS])
+    return buf.getvalue()
+
+
+def write_traits_csv(path, rows: Iterable[Dict[str, object]]) -> None:
+    """Write the trait table atomically."""
+    atomic_write_text(path, traits_csv_text(rows))
+
+
+def read_traits_csv(path) -> List[Dict[str, object]]:
+    """Rows of a traits.csv, numbers as floats (None where empty), id as int."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: missing columns {missing}")
+        rows = []
+        for r in reader:
+            out: Dict[str, object] = {}
+            for k, v in r.items():
+                if k in ("label", "units", "note"):
+                    out[k] = v
+                elif k == "id":
+                    out[k] = int(v)
+                else:
+                    try:
+                        out[k] = float(v) if v != "" else None
+                    except ValueError:
+                        out[k] = v
+            rows.append(out)
+    return rows
