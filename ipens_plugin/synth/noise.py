@@ -55,17 +55,12 @@ def fbm_3d(
 
 
 def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of `image` [H, W, C] at `uv` [N, 2] in [0, 1] (u along W, v along H)."""
+    """Bilinear lookup of float32 `image` [H, W, C] at `uv` [N, 2] in [0, 1] (u along W, v along H)."""
     h, w = image.shape[:2]
-    x = np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)
-    y = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
-    x0 = np.minimum(x.astype(np.int64), w - 2)
-    y0 = np.minimum(y.astype(np.int64), h - 2)
-    fx = (x - x0)[:, None].astype(np.float32)
-    fy = (y - y0)[:, None].astype(np.float32)
-    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
-    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    map_x = (np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)).astype(np.float32).reshape(-1, 1)
+    map_y = (np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)).astype(np.float32).reshape(-1, 1)
+    out = cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(uv), -1)
 
 
 def sample_trilinear(volume: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

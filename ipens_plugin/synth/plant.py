@@ -119,7 +119,7 @@ def _rice_panicle(rng: np.random.Generator, culm: og.OrganMesh) -> Tuple[List, L
     heading = rng.uniform(0, 2 * np.pi)
     rachis_len = rng.uniform(14.0, 20.0)
     rachis = og.bent_axis(tip, tangent, np.array([np.cos(heading), np.sin(heading), 0.0]),
-                          np.radians(rng.uniform(100.0, 140.0)), rachis_len, 48)
+                          np.radians(rng.uniform(130.0, 165.0)), rachis_len, 48)
     parts = [og.make_tube(rachis, np.linspace(0.09, 0.05, len(rachis)), sides=6)]
     t_r, n_r, b_r = og._frames_along(rachis)
     n_branches = int(rng.integers(7, 11))
@@ -135,11 +135,11 @@ def _rice_panicle(rng: np.random.Generator, culm: og.OrganMesh) -> Tuple[List, L
         k = int(round(frac * (len(rachis) - 1)))
         psi = j * 2.39996
         side = np.cos(psi) * n_r[k] + np.sin(psi) * b_r[k]
-        alpha = np.radians(rng.uniform(25.0, 45.0))
+        alpha = np.radians(rng.uniform(15.0, 30.0))
         direction = np.cos(alpha) * t_r[k] + np.sin(alpha) * side
         length = max(base_len[j], 0.5 + spacing * counts[j])
         branch = og.bent_axis(rachis[k], direction, np.array([0.0, 0.0, -1.0]),
-                              np.radians(rng.uniform(15.0, 40.0)), length, 24)
+                              np.radians(rng.uniform(30.0, 60.0)), length, 24)
         parts.append(og.make_tube(branch, np.full(len(branch), 0.04), sides=5))
         t_b, n_b, b_b = og._frames_along(branch)
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(branch, axis=0), axis=1))])

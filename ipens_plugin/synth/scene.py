@@ -62,11 +62,11 @@ def booth_textures(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.nda
     for face in range(6):
         palette = FLOOR_PALETTE if face == 0 else WALL_PALETTE
         fields = np.stack([noise.fbm_2d(rng, size, base_cells=int(rng.integers(2, 5))) for _ in palette], -1)
-        weights = np.exp(6.0 * fields)
+        weights = np.exp(25.0 * (fields - fields.max(-1, keepdims=True)))
         weights /= weights.sum(-1, keepdims=True)
         colour = weights @ palette
-        detail = noise.fbm_2d(rng, size, base_cells=16, falloff=0.8)
-        colour *= (0.7 + 0.6 * detail)[..., None]
+        detail = noise.fbm_2d(rng, size, base_cells=24, falloff=0.85)
+        colour *= (0.6 + 0.8 * detail)[..., None]
         faces.append(np.clip(colour, 0.0, 1.0))
     return np.stack(faces).astype(np.float32)
 
@@ -183,7 +183,7 @@ class Renderer:
         self.tri_material = np.concatenate(material)
         self.tri_albedo = np.concatenate(albedo)
         self.tri_strength = np.concatenate(strength)
-        self.vertex_normals = _vertex_normals(self.vertices, self.faces)
+        self.vertex_normals = _vertex_normals(self.vertices, self.faces).astype(np.float32)
         self.textures = booth_textures(rng)
         self.noise_lo, self.noise_hi = noise.box_bounds(self.vertices[len(bv):], 1.0)
         self.noise = noise.fbm_3d(rng, (128, 128, 128), base_cells=4)
@@ -191,7 +191,7 @@ class Renderer:
         self.scene.add_triangles(
             o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.faces.astype(np.uint32))
         )
-        self.lights = [(d / np.linalg.norm(d), i) for d, i in LIGHTS]
+        self.light_matrix = np.stack([i * d / np.linalg.norm(d) for d, i in LIGHTS], axis=1).astype(np.float32)
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
         rays = np.concatenate([origins, dirs], -1).astype(np.float32)
@@ -245,19 +245,19 @@ class Renderer:
         valid = prim < len(self.faces)
         out = np.zeros((len(prim), 3), dtype=np.float32)
         tri = prim[valid]
-        t = hits["t_hit"][valid].astype(np.float64)
-        points = eye + dirs[valid] * t[:, None]
-        bary = hits["primitive_uvs"][valid].astype(np.float64)
+        d = dirs[valid].astype(np.float32)
+        points = eye.astype(np.float32) + d * hits["t_hit"][valid][:, None]
+        bary = hits["primitive_uvs"][valid]
         f = self.faces[tri]
         vn = self.vertex_normals
         normal = (1 - bary[:, :1] - bary[:, 1:]) * vn[f[:, 0]] + bary[:, :1] * vn[f[:, 1]] + bary[:, 1:] * vn[f[:, 2]]
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        facing = np.einsum("ij,ij->i", normal, dirs[valid]) > 0
+        facing = np.einsum("ij,ij->i", normal, d) > 0
         normal[facing] *= -1.0
-        light = np.full(len(tri), AMBIENT)
-        for direction, intensity in self.lights:
-            light += intensity * np.clip(normal @ direction, 0.0, None)
-        out[valid] = self.surface_colour(points, tri) * light[:, None].astype(np.float32)
+        light = normal @ self.light_matrix
+        np.maximum(light, 0.0, out=light)
+        shade = AMBIENT + light.sum(axis=1)
+        out[valid] = self.surface_colour(points, tri) * shade[:, None]
         return out
 
 
