@@ -13,15 +13,16 @@ from tqdm import tqdm
 from typing_extensions import Annotated
 
 from ipens_plugin.rig.errors import RigError
+from ipens_plugin.rig.frames import BAG_SUFFIXES
 from ipens_plugin.rig.process import ProcessOptions, process
 
 
 @dataclass
 class Capture:
-    """Record colour (and depth) from a connected RealSense camera to a .bag file."""
+    """Record colour (and depth) from a connected RealSense camera to a recording (.db3; .bag with librealsense < 2.56)."""
 
     out: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="OUT")]
-    """The .bag file to write."""
+    """The recording to write; without a .db3/.bag suffix, .db3 is added."""
     seconds: float = 20.0
     fps: int = 30
     width: int = 1280
@@ -33,21 +34,25 @@ class Capture:
     overwrite: bool = False
 
     def run(self) -> None:
-        from ipens_plugin.rig.realsense import record_bag
+        from ipens_plugin.rig.realsense import connected_devices, record_bag
 
-        out = self.out if self.out.suffix == ".bag" else self.out.with_suffix(".bag")
+        out = self.out if self.out.suffix.lower() in BAG_SUFFIXES else self.out.with_name(self.out.name + ".db3")
         if out.exists() and not self.overwrite:
             raise RigError(f"{out} exists; pass --overwrite to replace it")
         if self.seconds <= 0:
             raise RigError(f"--seconds must be positive, got {self.seconds}")
+        if not connected_devices():
+            raise RigError("no RealSense camera found: connect one over USB 3 (check `rs-enumerate-devices`)")
         out.parent.mkdir(parents=True, exist_ok=True)
-        partial = out.with_name(f".{out.name}.partial")
+        partial = out.with_name(f".{out.stem}.partial{out.suffix}")
         with tqdm(total=int(self.seconds * self.fps), desc="recording", unit="frame") as bar:
             try:
                 n = record_bag(partial, self.seconds, self.fps, self.width, self.height, self.depth, self.serial, bar.update)
             except BaseException:
                 partial.unlink(missing_ok=True)
                 raise
+        if not partial.exists():
+            raise RigError(f"the camera produced no recording at {partial}")
         partial.replace(out)
         print(f"recorded {n} framesets ({self.width}x{self.height} @ {self.fps} fps{', depth' if self.depth else ''}) to {out}")
 
@@ -92,3 +97,7 @@ def main(argv: Optional[list] = None) -> int:
 
 def entrypoint() -> None:
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -18,7 +18,8 @@ import numpy as np
 from ipens_plugin.rig.errors import RigError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
+BAG_SUFFIXES = (".bag", ".db3")
+"""RealSense recordings: ROS1 .bag (librealsense < 2.56) and ROS2 .db3 (2.56+)."""
 SHARPNESS_MAX_WIDTH_PX = 640
 """Sharpness is measured on a copy at most this wide: cheaper, and less sensitive to sensor noise."""
 
@@ -123,13 +124,13 @@ def open_image_folder(path: Path, source_fps: Optional[float]) -> FrameSource:
 
 
 def open_source(path: Path, source_fps: Optional[float] = None) -> FrameSource:
-    """Open a .bag, a video file or an image folder by what `path` is."""
+    """Open a RealSense recording (.bag/.db3), a video file or an image folder by what `path` is."""
     path = Path(path)
     if not path.exists():
         raise RigError(f"input {path} does not exist")
     if path.is_dir():
         return open_image_folder(path, source_fps)
-    if path.suffix.lower() == ".bag":
+    if path.suffix.lower() in BAG_SUFFIXES:
         from ipens_plugin.rig.realsense import open_bag
 
         return open_bag(path)

@@ -55,6 +55,8 @@ class ProcessOptions:
     """COLMAP camera model for video/images; a .bag uses its factory intrinsics (PINHOLE/OPENCV) as the start."""
     focal_px: Optional[float] = None
     """Known focal length in pixels (video/images); default: COLMAP's guess, refined by bundle adjustment."""
+    refine_intrinsics: bool = False
+    """Let bundle adjustment refine a .bag's factory intrinsics (default: keep them, they are calibrated)."""
     min_relative_sharpness: float = 0.35
     """Drop a key frame less sharp than this fraction of its neighbours' median sharpness (blur)."""
     min_keyframes: int = 8
@@ -98,8 +100,8 @@ def _camera_guess(source: FrameSource, opts: ProcessOptions, width: int, height:
     if intr is not None and (intr.width, intr.height) == (width, height):
         if any(abs(c) > 1e-9 for c in intr.coeffs[:4]):
             k1, k2, p1, p2 = intr.coeffs[:4]
-            return CameraGuess("OPENCV", [intr.fx, intr.fy, intr.cx, intr.cy, k1, k2, p1, p2])
-        return CameraGuess("PINHOLE", [intr.fx, intr.fy, intr.cx, intr.cy])
+            return CameraGuess("OPENCV", [intr.fx, intr.fy, intr.cx, intr.cy, k1, k2, p1, p2], not opts.refine_intrinsics)
+        return CameraGuess("PINHOLE", [intr.fx, intr.fy, intr.cx, intr.cy], not opts.refine_intrinsics)
     if opts.focal_px is None:
         return CameraGuess(opts.camera_model)
     f, cx, cy = opts.focal_px, width / 2.0, height / 2.0

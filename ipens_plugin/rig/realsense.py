@@ -1,10 +1,14 @@
-"""Intel RealSense: record a .bag from a connected camera, and play one back as colour + aligned depth."""
+"""Intel RealSense: record from a connected camera, and play a recording back as colour + aligned depth.
+
+librealsense 2.56+ (the installed pyrealsense2 2.59) records ROS2 bags, one `.db3` file; it
+still plays back the older ROS1 `.bag` files. Both are "bags" here.
+"""
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -39,7 +43,9 @@ def record_bag(
     serial: Optional[str] = None,
     progress=None,
 ) -> int:
-    """Record colour (and depth) to `out_path` for `seconds`; returns the number of framesets seen.
+    """Record colour (and depth) to `out_path` (.db3, or .bag with an older librealsense) for `seconds`.
+
+    Returns the number of framesets seen.
 
     Depth is recorded at the colour resolution where the camera allows it, so that playback can
     align it to colour; the D435i supports 1280x720 for both at 30 fps.
@@ -76,18 +82,24 @@ def record_bag(
 
 
 def open_bag(path: Path) -> FrameSource:
-    """A RealSense .bag as a FrameSource: colour frames (BGR), depth aligned to colour in metres, intrinsics."""
+    """A RealSense recording as a FrameSource: colour frames (BGR), depth aligned to colour in metres, intrinsics.
+
+    The file is opened as a playback device with real-time playback off *before* its sensors
+    start, so playback waits for us and no frame is dropped (a pipeline starts in real time and
+    loses the first frames). Colour and depth are paired by librealsense's syncer; a colour
+    frame without a partner simply has no depth.
+    """
     rs = _rs()
     info = _probe_bag(rs, path)
 
     def frames() -> Iterator[RawFrame]:
-        pipeline, profile = _start_playback(rs, path)
+        playback, sensors, sync = _start_playback(rs, path)
         align = rs.align(rs.stream.color) if info["has_depth"] else None
-        playback = profile.get_device().as_playback()
         t0, k, last_ts = None, 0, None
         try:
             while True:
-                ok, frameset = pipeline.try_wait_for_frames(2000)
+                stopped = playback.current_status() == rs.playback_status.stopped
+                ok, frameset = sync.try_wait_for_frames(200 if stopped else 5000)
                 if not ok:
                     break
                 colour = frameset.get_color_frame()
@@ -95,11 +107,11 @@ def open_bag(path: Path) -> FrameSource:
                     continue
                 ts = colour.get_timestamp() / 1000.0
                 if last_ts is not None and ts <= last_ts:
-                    break  # playback wrapped around or repeated
+                    continue  # a repeated frame
                 last_ts = ts
                 t0 = ts if t0 is None else t0
                 depth_m = None
-                if align is not None:
+                if align is not None and frameset.get_depth_frame():
                     aligned = align.process(frameset)
                     dframe = aligned.get_depth_frame()
                     if dframe:
@@ -108,10 +120,10 @@ def open_bag(path: Path) -> FrameSource:
                 bgr = _to_bgr(np.asanyarray(colour.get_data()), info["colour_format"])
                 yield RawFrame(index=k, time_s=ts - t0, bgr=bgr, depth_m=depth_m)
                 k += 1
-                if playback.current_status() == rs.playback_status.stopped:
-                    break
         finally:
-            pipeline.stop()
+            for sensor in sensors:
+                sensor.stop()
+                sensor.close()
 
     return FrameSource(
         kind="bag",
@@ -124,51 +136,62 @@ def open_bag(path: Path) -> FrameSource:
     )
 
 
-def _start_playback(rs, path: Path):
-    config = rs.config()
-    rs.config.enable_device_from_file(config, str(path), repeat_playback=False)
-    pipeline = rs.pipeline()
+def _load(rs, path: Path):
     try:
-        profile = pipeline.start(config)
+        return rs.context().load_device(str(path))
     except RuntimeError as exc:
-        raise RigError(f"cannot play back {path} as a RealSense recording: {exc}") from exc
-    profile.get_device().as_playback().set_real_time(False)
-    return pipeline, profile
+        raise RigError(f"cannot open {path} as a RealSense recording: {exc}") from exc
+
+
+def _wanted_profiles(rs, sensor) -> list:
+    return [p for p in sensor.get_stream_profiles() if p.stream_type() in (rs.stream.color, rs.stream.depth)]
+
+
+def _start_playback(rs, path: Path):
+    device = _load(rs, path)
+    playback = device.as_playback()
+    playback.set_real_time(False)
+    sync = rs.syncer(16)
+    sensors = []
+    for sensor in device.query_sensors():
+        profiles = _wanted_profiles(rs, sensor)
+        if profiles:
+            sensor.open(profiles)
+            sensor.start(sync)
+            sensors.append(sensor)
+    return playback, sensors, sync
 
 
 def _probe_bag(rs, path: Path) -> dict:
-    pipeline, profile = _start_playback(rs, path)
-    try:
-        colour, depth = None, None
-        for stream in profile.get_streams():
-            if stream.stream_type() == rs.stream.color:
-                colour = stream.as_video_stream_profile()
-            elif stream.stream_type() == rs.stream.depth:
-                depth = stream
-        if colour is None:
-            raise RigError(f"{path} has no colour stream")
-        intr = colour.get_intrinsics()
-        depth_scale = 0.0
-        if depth is not None:
-            depth_scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
-        return {
-            "fps": float(colour.fps()),
-            "colour_format": str(colour.format()),
-            "has_depth": depth is not None and depth_scale > 0,
-            "depth_scale": depth_scale,
-            "intrinsics": ColourIntrinsics(
-                fx=float(intr.fx),
-                fy=float(intr.fy),
-                cx=float(intr.ppx),
-                cy=float(intr.ppy),
-                width=int(intr.width),
-                height=int(intr.height),
-                model=str(intr.model),
-                coeffs=[float(c) for c in intr.coeffs],
-            ),
-        }
-    finally:
-        pipeline.stop()
+    device = _load(rs, path)
+    colour, depth, depth_scale = None, None, 0.0
+    for sensor in device.query_sensors():
+        for profile in _wanted_profiles(rs, sensor):
+            if profile.stream_type() == rs.stream.color and colour is None:
+                colour = profile.as_video_stream_profile()
+            elif profile.stream_type() == rs.stream.depth and depth is None:
+                depth = profile
+                if sensor.is_depth_sensor():
+                    depth_scale = float(sensor.as_depth_sensor().get_depth_scale())
+    if colour is None:
+        raise RigError(f"{path} has no colour stream")
+    intr = colour.get_intrinsics()
+    return {
+        "fps": float(colour.fps()),
+        "colour_format": str(colour.format()),
+        "has_depth": depth is not None and depth_scale > 0,
+        "depth_scale": depth_scale,
+        "intrinsics": ColourIntrinsics(
+            fx=float(intr.fx),
+            fy=float(intr.fy),
+            cx=float(intr.ppx),
+            cy=float(intr.ppy),
+            width=int(intr.width),
+            height=int(intr.height),
+            model=str(intr.model),
+            coeffs=[float(c) for c in intr.coeffs],
+        ),
+    }
 
 
 def _to_bgr(data: np.ndarray, fmt: str) -> np.ndarray:
@@ -186,3 +209,68 @@ def _to_bgr(data: np.ndarray, fmt: str) -> np.ndarray:
     if fmt.endswith("yuyv"):
         return cv2.cvtColor(data, cv2.COLOR_YUV2BGR_YUYV)
     raise RigError(f"unsupported colour format {fmt} in the recording; record bgr8 or rgb8")
+
+
+def write_recording(
+    out_path: Path,
+    frames_bgr: Sequence[np.ndarray],
+    depths_m: Optional[Sequence[np.ndarray]],
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    fps: int = 30,
+    depth_units_m: float = 0.001,
+) -> None:
+    """Write colour (and depth, aligned to colour) frames as a RealSense recording through a software device.
+
+    The file is what `record_bag` would produce from a camera whose depth and colour share one
+    pinhole model (identity extrinsics), so `open_bag` and the whole `process` path can be run
+    without hardware. The suffix must be one the installed librealsense records (.db3 for 2.56+).
+    """
+    rs = _rs()
+    h, w = frames_bgr[0].shape[:2]
+    dev = rs.software_device()
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = w, h, fx, fy, cx, cy
+    intr.model, intr.coeffs = rs.distortion.brown_conrady, [0.0] * 5
+
+    def stream(sensor, kind, uid, fmt, bpp):
+        v = rs.video_stream()
+        v.type, v.index, v.uid, v.width, v.height, v.fps, v.bpp, v.fmt, v.intrinsics = kind, 0, uid, w, h, fps, bpp, fmt, intr
+        return sensor.add_video_stream(v)
+
+    sensors = []
+    colour_sensor = dev.add_sensor("Color")
+    colour_profile = stream(colour_sensor, rs.stream.color, 1, rs.format.bgr8, 3)
+    sensors.append((colour_sensor, colour_profile, 3, [np.ascontiguousarray(f) for f in frames_bgr]))
+    if depths_m is not None:
+        depth_sensor = dev.add_sensor("Depth")
+        depth_profile = stream(depth_sensor, rs.stream.depth, 0, rs.format.z16, 2)
+        depth_sensor.add_read_only_option(rs.option.depth_units, depth_units_m)
+        identity = rs.extrinsics()
+        identity.rotation, identity.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 0]
+        depth_profile.register_extrinsics_to(colour_profile, identity)
+        raw = [np.clip(np.round(d / depth_units_m), 0, 65535).astype(np.uint16) for d in depths_m]
+        sensors.insert(0, (depth_sensor, depth_profile, 2, raw))
+    try:
+        recorder = rs.recorder(str(out_path), dev)
+    except RuntimeError as exc:
+        raise RigError(f"cannot record to {out_path}: {exc}") from exc
+    for sensor, profile, _, _ in sensors:
+        sensor.open(profile)
+        sensor.start(lambda f: None)
+    for k in range(len(frames_bgr)):
+        for sensor, profile, bpp, data in sensors:
+            frame = rs.software_video_frame()
+            frame.pixels, frame.bpp, frame.stride = data[k], bpp, w * bpp
+            frame.timestamp, frame.frame_number = k * 1000.0 / fps, k
+            frame.domain = rs.timestamp_domain.hardware_clock
+            frame.profile = profile.as_video_stream_profile()
+            if bpp == 2:
+                frame.depth_units = depth_units_m
+            sensor.on_video_frame(frame)
+    for sensor, _, _, _ in sensors:
+        sensor.stop()
+        sensor.close()
+    del recorder

@@ -25,6 +25,9 @@ class CameraGuess:
     model: str = "SIMPLE_RADIAL"
     params: Optional[List[float]] = None
     """In the order of the COLMAP model, e.g. PINHOLE: fx, fy, cx, cy."""
+    fixed: bool = False
+    """Keep `params` as given (calibrated factory intrinsics): an orbit constrains fx and fy separately
+    only weakly, and a free fy/fx trades off against the camera tilt."""
 
 
 @dataclass
@@ -123,7 +126,11 @@ def run_sfm(
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = num_threads
     options.multiple_models = False
-    options.ba_refine_principal_point = refine_principal_point
+    options.ba_refine_principal_point = refine_principal_point and not camera.fixed
+    options.ba_refine_focal_length = not camera.fixed
+    options.ba_refine_extra_params = not camera.fixed
+    options.mapper.abs_pose_refine_focal_length = not camera.fixed
+    options.mapper.abs_pose_refine_extra_params = not camera.fixed
     options.extract_colors = False
     options.random_seed = 0
     models_dir = work_dir / "sparse"

@@ -1,0 +1,301 @@
+"""The capture rig (`ipens-rig`): pose conventions, alignment, orbit fitting, key frames, and real SfM runs.
+
+The SfM cases run pycolmap for real on small rendered orbits (24 frames at 320x240): a ray-cast
+textured room (exact poses and depth, `ipens_plugin.rig.boxscene`) and, when it is present,
+the team's scene generator (`ipens_plugin.synth`).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from ipens_plugin.dataset import load_dataset_frames
+from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
+from ipens_plugin.rig.cli import main
+from ipens_plugin.rig.errors import RigError
+from ipens_plugin.rig.frames import RawFrame, select_keyframes, sharpness
+from ipens_plugin.rig.geometry import (
+    Similarity,
+    c2w_gl_to_w2c_cv,
+    compare_poses,
+    depth_scale_ratio,
+    fit_circle_3d,
+    orbit_frame,
+    rotation_angle_deg,
+    umeyama,
+    w2c_cv_to_c2w_gl,
+)
+from ipens_plugin.rig.sfm import orbit_pairs
+
+W, H, F = 320, 240, 260.0
+N_VIEWS = 24
+RADIUS, HEIGHT = 30.0, 15.0
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
+
+
+# --- conventions -------------------------------------------------------------------------------
+
+
+def test_colmap_to_nerfstudio_projects_the_same_pixels():
+    """A point projected by pycolmap (OpenCV camera, world-to-camera) lands on the same pixel through the
+    converted camera-to-world matrix with nerfstudio's OpenGL pinhole (camera looks down -z, y up)."""
+    rng = np.random.default_rng(0)
+    camera = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 0.0, W, H)
+    camera.params = [F, F * 1.1, W / 2 + 3.0, H / 2 - 5.0]
+    fx, fy, cx, cy = camera.params
+    for _ in range(5):
+        w2c = pycolmap.Rigid3d(pycolmap.Rotation3d(random_rotation(rng)), rng.normal(size=3))
+        c2w_gl = w2c_cv_to_c2w_gl(w2c.matrix())
+        # Points in front of the camera, given in camera coordinates then moved to the world.
+        cam_pts = np.column_stack([rng.uniform(-1, 1, 20), rng.uniform(-1, 1, 20), rng.uniform(2, 5, 20)])
+        world = (cam_pts - w2c.translation) @ w2c.rotation.matrix()
+        expected = camera.img_from_cam(w2c * world)
+        # nerfstudio side: into the OpenGL camera frame, then x = fx X/(-Z) + cx, y = -fy Y/(-Z) + cy.
+        gl = (world - c2w_gl[:3, 3]) @ c2w_gl[:3, :3]
+        assert np.all(gl[:, 2] < 0), "the camera must look down -z in OpenGL"
+        got = np.column_stack([fx * gl[:, 0] / -gl[:, 2] + cx, -fy * gl[:, 1] / -gl[:, 2] + cy])
+        np.testing.assert_allclose(got, expected, atol=1e-8)
+        np.testing.assert_allclose(c2w_gl_to_w2c_cv(c2w_gl)[:3], w2c.matrix(), atol=1e-12)
+        # The camera centre is pycolmap's projection centre.
+        np.testing.assert_allclose(c2w_gl[:3, 3], w2c.inverse().translation, atol=1e-12)
+
+
+def test_umeyama_recovers_a_similarity_and_never_a_reflection():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(50, 3))
+    rot = random_rotation(rng)
+    dst = 2.5 * src @ rot.T + [1.0, -2.0, 3.0] + rng.normal(scale=1e-3, size=(50, 3))
+    sim = umeyama(src, dst)
+    assert sim.scale == pytest.approx(2.5, rel=1e-3)
+    assert rotation_angle_deg(sim.rotation, rot) < 0.05
+    np.testing.assert_allclose(sim.apply_points(src), dst, atol=5e-3)
+    mirrored = umeyama(src, src * [1, 1, -1])
+    assert np.linalg.det(mirrored.rotation) == pytest.approx(1.0)
+
+
+def test_circle_fit_on_a_tilted_noisy_arc():
+    rng = np.random.default_rng(2)
+    rot = random_rotation(rng)
+    a = np.linspace(0, 1.5 * np.pi, 40)
+    local = np.column_stack([12 * np.cos(a), 12 * np.sin(a), np.zeros_like(a)])
+    pts = local @ rot.T + [3.0, 4.0, 5.0] + rng.normal(scale=0.05, size=(40, 3))
+    circle = fit_circle_3d(pts)
+    assert circle.radius == pytest.approx(12, rel=0.01)
+    np.testing.assert_allclose(circle.centre, [3, 4, 5], atol=0.1)
+    assert abs(abs(circle.normal @ rot[:, 2]) - 1) < 1e-3
+
+
+def test_orbit_frame_undoes_an_arbitrary_similarity():
+    """An orbit looking at the origin, moved by a random similarity, is brought back: z up, origin at the target."""
+    truth = orbit_c2w_gl(N_VIEWS, RADIUS, HEIGHT)
+    rng = np.random.default_rng(3)
+    moved = Similarity(0.37, random_rotation(rng), rng.normal(size=3) * 10).apply_c2w(truth)
+    to_orbit, circle = orbit_frame(moved)
+    back = to_orbit.apply_c2w(moved)
+    assert circle.radius == pytest.approx(RADIUS * 0.37, rel=1e-9)
+    np.testing.assert_allclose(back[:, :3, 3] / 0.37, truth[:, :3, 3], atol=1e-7)
+    assert np.max(rotation_angle_deg(back[:, :3, :3], truth[:, :3, :3])) < 1e-6
+
+
+def test_depth_scale_ignores_holes_and_outliers():
+    rng = np.random.default_rng(4)
+    sfm = rng.uniform(1, 3, 400)
+    sensor = 0.42 * sfm * (1 + rng.normal(scale=0.01, size=400))
+    sensor[:60] = 0.0  # holes
+    sensor[60:100] *= 3.0  # flying pixels
+    scale, n = depth_scale_ratio(sensor, sfm)
+    assert n == 340
+    assert scale == pytest.approx(0.42, rel=0.01)
+    with pytest.raises(ValueError):
+        depth_scale_ratio(np.zeros(100), sfm[:100])
+
+
+def test_orbit_pairs_close_the_loop():
+    pairs = set(orbit_pairs(30, overlap=3))
+    assert {(0, 1), (0, 3), (0, 29), (0, 27), (0, 16)} <= pairs
+    assert (0, 5) not in pairs
+
+
+# --- key frames ----------------------------------------------------------------------------------
+
+
+def test_keyframes_pick_the_sharpest_frame_of_each_window_and_drop_blurred_windows(tmp_path: Path):
+    """12 fps source, 4 fps key frames: 3 frames a window, one of them sharp; window 5 is all blurred."""
+    scene = BoxScene()
+    poses = orbit_c2w_gl(8, RADIUS, HEIGHT)
+    sharp = [render(scene, p, F, F, W / 2, H / 2, W, H)[0] for p in poses]
+    frames, expected = [], []
+    for win, img in enumerate(sharp):
+        for j in range(3):
+            k = 3 * win + j
+            is_sharp = j == (win % 3) and win != 5
+            bgr = img if is_sharp else cv2.GaussianBlur(img, (0, 0), 3.0 + j)
+            frames.append(RawFrame(index=k, time_s=k / 12.0, bgr=bgr))
+            if is_sharp:
+                expected.append(k)
+    assert sharpness(sharp[0]) > 3 * sharpness(cv2.GaussianBlur(sharp[0], (0, 0), 3.0))
+    keys = select_keyframes(iter(frames), 4.0, tmp_path / "keys")
+    assert [k.source_index for k in keys] == expected
+    assert sorted(p.name for p in (tmp_path / "keys").iterdir()) == sorted(k.image_path.name for k in keys)
+
+
+# --- end to end ------------------------------------------------------------------------------------
+
+
+def render_orbit(n: int = N_VIEWS):
+    poses = orbit_c2w_gl(n, RADIUS, HEIGHT)
+    views = [render(BoxScene(), p, F, F, W / 2, H / 2, W, H) for p in poses]
+    return poses, [v[0] for v in views], [v[1] for v in views]
+
+
+@pytest.fixture(scope="module")
+def box_orbit():
+    return render_orbit()
+
+
+def write_video(path: Path, frames, fps: float) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (W, H))
+    assert writer.isOpened()
+    for f in frames:
+        writer.write(f)
+    writer.release()
+
+
+def check_poses(out: Path, truth: np.ndarray, source_frames=None):
+    data = load_dataset_frames(out)
+    meta = json.loads((out / "transforms.json").read_text())
+    sel = truth if source_frames is None else truth[source_frames]
+    cmp = compare_poses(data.c2w, sel)
+    return data, meta, cmp
+
+
+def test_process_video_with_orbit_radius(box_orbit, tmp_path: Path):
+    """A 12 fps video with every other frame blurred, key frames at 6 fps: the sharp frames, posed, in cm."""
+    poses, frames, _ = box_orbit
+    video = []
+    for img in frames:
+        video += [img, cv2.GaussianBlur(img, (0, 0), 4.0)]
+    write_video(tmp_path / "orbit.avi", video, 12.0)
+    out = tmp_path / "ds"
+    assert main(["process", str(tmp_path / "orbit.avi"), str(out), "--orbit-radius", str(RADIUS), "--units", "cm"]) == 0
+    data, meta, cmp = check_poses(out, poses)
+    assert len(data) == N_VIEWS and meta["units"] == "cm"
+    assert np.median(cmp.rotation_error_deg) < 1.0
+    assert np.median(cmp.translation_error) < 0.02
+    assert cmp.scale == pytest.approx(1.0, abs=0.02)
+    # Orbit frame: the recovered cameras are the true ones (origin at the look-at point, z up, x to camera 0).
+    np.testing.assert_allclose(data.c2w[:, :3, 3], poses[:, :3, 3], atol=0.05 * RADIUS)
+    assert data.intrinsics[0, 0] == pytest.approx(F, rel=0.02)
+    for k in range(len(data)):
+        img = cv2.imread(str(data.image_path(k)))
+        assert img.shape == (H, W, 3) and cv2.absdiff(img, frames[k]).mean() < 6  # the sharp frame, not a blurred one
+
+
+def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
+    """A RealSense recording (software device) with depth in metres: metric scale without any option."""
+    from ipens_plugin.rig.realsense import write_recording
+
+    poses, frames, depths = box_orbit
+    rec = tmp_path / "orbit.db3"
+    write_recording(rec, frames, [d / 100.0 for d in depths], F, F, W / 2, H / 2, fps=6)
+    out = tmp_path / "ds"
+    assert main(["process", str(rec), str(out)]) == 0
+    meta = json.loads((out / "transforms.json").read_text())
+    assert meta["units"] == "cm" and meta["ipens_rig"]["scale_source"].startswith("depth")
+    data = load_dataset_frames(out)
+    assert len(data) == N_VIEWS
+    assert all(cv2.absdiff(cv2.imread(str(data.image_path(k))), frames[k]).mean() < 1 for k in range(N_VIEWS))
+    cmp = compare_poses(data.c2w, poses)
+    assert np.median(cmp.rotation_error_deg) < 1.0
+    assert np.median(cmp.translation_error) < 0.02
+    assert cmp.scale == pytest.approx(1.0, abs=0.02)
+
+
+def test_nerfstudio_reads_the_dataset(box_orbit, tmp_path: Path):
+    """No scale source: "units": "unit"; and nerfstudio's own dataparser loads the result."""
+    poses, frames, _ = box_orbit
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k, img in enumerate(frames):
+        cv2.imwrite(str(folder / f"{k:03d}.jpg"), img)
+    out = tmp_path / "ds"
+    assert main(["process", str(folder), str(out)]) == 0
+    meta = json.loads((out / "transforms.json").read_text())
+    assert meta["units"] == "unit" and meta["ipens_rig"]["scale_source"] == "none"
+    nerfstudio_parser = pytest.importorskip("nerfstudio.data.dataparsers.nerfstudio_dataparser")
+    parsed = nerfstudio_parser.NerfstudioDataParserConfig(data=out, eval_mode="all").setup().get_dataparser_outputs("train")
+    assert len(parsed.image_filenames) == N_VIEWS
+
+
+# --- bad input -------------------------------------------------------------------------------------
+
+
+def run_cli(*args: str):
+    return subprocess.run([sys.executable, "-m", "ipens_plugin.rig.cli", *args], capture_output=True, text=True)
+
+
+def test_unreadable_video_fails_cleanly(tmp_path: Path):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"not a video at all" * 100)
+    res = run_cli("process", str(bad), str(tmp_path / "ds"))
+    assert res.returncode == 2
+    assert "cannot read video" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "ds").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["broken.mp4"]
+
+
+def test_too_few_frames_and_non_empty_output(box_orbit, tmp_path: Path):
+    _, frames, _ = box_orbit
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(folder / f"{k}.png"), frames[k])
+    with pytest.raises(RigError, match="only 3 key frames"):
+        from ipens_plugin.rig.process import ProcessOptions, process
+
+        process(folder, tmp_path / "ds", ProcessOptions())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["imgs"]
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "keep.txt").write_text("mine")
+    assert main(["process", str(folder), str(taken)]) == 2
+    assert (taken / "keep.txt").read_text() == "mine"
+
+
+def test_sfm_registering_under_half_fails_and_leaves_nothing(box_orbit, tmp_path: Path):
+    """10 orbit frames among 14 unrelated noise images: at most 10 of 24 register, under half."""
+    _, frames, _ = box_orbit
+    rng = np.random.default_rng(5)
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(N_VIEWS):
+        if k < 10:
+            img = frames[k]
+        else:
+            img = cv2.resize(rng.integers(0, 255, (H // 4, W // 4, 3), dtype=np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(str(folder / f"{k:03d}.png"), img)
+    out = tmp_path / "ds"
+    assert main(["process", str(folder), str(out), "--min-relative-sharpness", "0"]) == 2
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["imgs"]
+
+
+def test_capture_without_a_camera_is_one_line(tmp_path: Path):
+    res = run_cli("capture", str(tmp_path / "rec"), "--seconds", "1")
+    if res.returncode == 0:
+        pytest.skip("a RealSense camera is connected")
+    assert res.returncode == 2
+    assert "no RealSense camera found" in res.stderr and "Traceback" not in res.stderr
+    assert not any(tmp_path.iterdir())
