@@ -103,10 +103,6 @@ def class_scores(per_instance: Mapping[int, Mapping[str, float]], class_of: Mapp
         fp = sum(per_instance[i]["fp"] for i in members)
         fn = sum(per_instance[i]["fn"] for i in members)
         micro = _scores(tp, fp, fn)
-        if all("precision" in per_instance[i] for i in members):
-            # with nearest-neighbour matching precision and recall count different point sets
-            tp_p = sum(per_instance[i]["precision"] * 0 + per_instance[i]["tp"] for i in members)
-            del tp_p
         micro["n_instances"] = float(len(members))
         micro["miou"] = float(np.nanmean([per_instance[i]["iou"] for i in members]))
         micro["mf1"] = float(np.nanmean([per_instance[i]["f1"] for i in members]))

@@ -4,7 +4,7 @@
 plant as captured, with an `instance` and a `score` field per point); the
 per-target files `OUT/instances/<id>_<label>.ply` and the `color` entries of
 `OUT/instances.json` carry each target's own instance colour from
-`instance_color`, so that loading the folder in a viewer shows the organs apart.
+`ipens_plugin.palette.instance_color` (the viewer's colours too), so that loading the folder in a viewer shows the organs apart.
 
 All coordinates are in the dataset frame and units. PLY I/O is plain numpy: a
 binary little-endian writer, and a reader for binary (either endianness) and
@@ -13,7 +13,6 @@ ASCII vertex data as written by Open3D, trimesh, CloudCompare and this module.
 
 from __future__ import annotations
 
-import colorsys
 import json
 import os
 import re
@@ -25,6 +24,7 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 import numpy as np
 
 from ipens_plugin.atomic import atomic_write_bytes
+from ipens_plugin.palette import instance_color
 
 DEFAULT_UNITS = "unit"
 """Unit name when nothing says otherwise (CONTRACTS §1)."""
@@ -72,16 +72,6 @@ class LabelledCloud(NamedTuple):
     labels_by_id: Dict[int, str]
     """Label of each instance id present (or listed in instances.json)."""
     units: str
-
-
-def instance_color(instance_id: int) -> Tuple[int, int, int]:
-    """A distinct, saturated colour per id (golden-ratio hue steps); id 0 (no target) is grey."""
-    if int(instance_id) <= 0:
-        return (128, 128, 128)
-    hue = (0.07 + 0.6180339887498949 * int(instance_id)) % 1.0
-    value = 0.95 if int(instance_id) % 2 else 0.75
-    r, g, b = colorsys.hsv_to_rgb(hue, 0.85, value)
-    return (int(round(r * 255)), int(round(g * 255)), int(round(b * 255)))
 
 
 def safe_label(label: str) -> str:

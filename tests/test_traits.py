@@ -1,0 +1,214 @@
+"""Trait extraction on analytic shapes with known answers, and the ipens-traits command on real files."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ipens_plugin.plyio import write_instances
+from ipens_plugin.traits.leaf import arap_flatten, leaf_width
+from ipens_plugin.traits.length import centerline, paper_walk_length
+from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
+from ipens_plugin.traits.preprocess import config_for, mean_spacing, preprocess, voxel_downsample
+from ipens_plugin.traits.table import COLUMNS, REQUIRED_COLUMNS, compute_traits
+from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
+
+
+def ellipsoid_surface(a: float, b: float, c: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    d = rng.normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True) * np.array([a, b, c])
+
+
+def rectangle(length: float, width: float, density: float, rng: np.random.Generator) -> np.ndarray:
+    n = int(length * width * density)
+    return np.stack([rng.random(n) * length, (rng.random(n) - 0.5) * width, np.zeros(n)], 1)
+
+
+def ribbon(length: float, width: float, radius: float, density: float, rng: np.random.Generator) -> np.ndarray:
+    """A strip bent along a circular arc of the given radius (midrib arc length = length)."""
+    n = int(length * width * density)
+    u, v = rng.random(n) * length, (rng.random(n) - 0.5) * width
+    th = u / radius
+    return np.stack([radius * np.sin(th), v, radius * (1 - np.cos(th))], 1)
+
+
+def test_units_convert_default_sizes() -> None:
+    cm, note = config_for("grain", "cm")
+    mm, _ = config_for("grain", "mm")
+    m, _ = config_for("grain", "m")
+    assert note is None and mm.voxel_size == pytest.approx(10 * cm.voxel_size)
+    assert m.voxel_size == pytest.approx(cm.voxel_size / 100)
+    assert config_for("leaf", "furlong")[1] is not None
+
+
+def test_voxel_downsample_and_denoise_keep_the_organ() -> None:
+    rng = np.random.default_rng(0)
+    pts = rectangle(10, 1, 400, rng)
+    down = voxel_downsample(pts, 0.1)
+    assert 900 <= len(down) <= 1100  # one point per occupied 1 mm voxel of a 10 x 1 cm sheet
+    floaters = np.array([[5.0, 0.0, 3.0], [2.0, 4.0, -2.0]])
+    kept = preprocess(np.vstack([pts, floaters]), config_for("leaf", "cm")[0])
+    assert not np.any(np.abs(kept[:, 2]) > 1.0)
+    assert kept[:, 0].min() < 0.1 and kept[:, 0].max() > 9.9  # rim and ends survive
+
+
+def test_ellipsoid_volume_and_paper_voxel_volume() -> None:
+    rng = np.random.default_rng(1)
+    a, b, c = 0.35, 0.15, 0.1
+    pts = voxel_downsample(ellipsoid_surface(a, b, c, 20000, rng), 0.02)
+    solid = alpha_solid(pts, mean_spacing(pts))
+    true = 4 / 3 * np.pi * a * b * c
+    assert solid.volume == pytest.approx(true, rel=0.04)
+    assert volume_voxels(len(pts), 0.02) == pytest.approx(len(pts) * 8e-6)
+    # two grains apart: the sum of their volumes, not their convex hull
+    two = np.vstack([pts, pts + [1.5, 0, 0]])
+    assert alpha_solid(two, mean_spacing(two)).volume == pytest.approx(2 * true, rel=0.05)
+
+
+def test_flat_points_have_no_volume() -> None:
+    rng = np.random.default_rng(2)
+    with pytest.raises(TraitError, match="flat"):
+        alpha_solid(rectangle(2, 1, 200, rng), 0.05)
+
+
+def test_rectangle_length_width_area() -> None:
+    rng = np.random.default_rng(3)
+    row = compute_traits(rectangle(20, 1.2, 400, rng), "leaf", "cm", 4)
+    assert row["length"] == pytest.approx(20, rel=0.02)
+    assert row["width"] == pytest.approx(1.2, rel=0.06)
+    assert row["area"] == pytest.approx(24, rel=0.05)
+    assert row["area_hull"] <= row["area_repaired"] <= row["area"] * 1.05
+    assert "note" not in row
+
+
+def test_curved_ribbon_arc_length_beats_the_chord() -> None:
+    rng = np.random.default_rng(4)
+    pts = ribbon(20, 1.0, 8.0, 400, rng)  # 143 degrees of arc; chord 15.6
+    row = compute_traits(pts, "leaf", "cm")
+    assert row["length"] == pytest.approx(20, rel=0.03)
+    assert row["width"] == pytest.approx(1.0, rel=0.08)
+    assert row["area"] == pytest.approx(20, rel=0.06)
+    walk, base = paper_walk_length(voxel_downsample(pts, 0.08))
+    assert walk > 14 and len(base) > 10
+
+
+def test_hole_is_filled() -> None:
+    rng = np.random.default_rng(5)
+    pts = rectangle(6, 2, 600, rng)
+    pts = pts[np.linalg.norm(pts[:, :2] - [3, 0], axis=1) > 0.4]  # a 0.8 cm hole
+    pts = voxel_downsample(pts, 0.05)
+    h = mean_spacing(pts)
+    faces_alpha, faces_rep = sheet_alpha_mesh(pts, pts[:, :2], alpha=2.5 * h)
+    hole = np.pi * 0.4 ** 2
+    assert mesh_area(pts, faces_rep) - mesh_area(pts, faces_alpha) == pytest.approx(hole, rel=0.25)
+
+
+def test_arap_flattens_a_bent_sheet_isometrically() -> None:
+    rng = np.random.default_rng(6)
+    pts = voxel_downsample(ribbon(10, 2.0, 6.0, 400, rng), 0.1)  # 95 degrees of arc
+    line = centerline(pts, mean_spacing(pts))
+    # a short, wide strip: the straight end extrapolation over a half-width costs ~3 % here
+    assert line.length == pytest.approx(10, rel=0.05)
+    h = mean_spacing(pts)
+    # a deliberately distorted start: the chord-projected coordinates
+    init = pts[:, [0, 1]]
+    from scipy.spatial import Delaunay
+
+    faces = Delaunay(np.stack([line.s, pts[:, 1]], 1)).simplices
+    from ipens_plugin.traits.meshing import triangle_circumradius
+
+    faces = faces[triangle_circumradius(pts, faces) < 2.5 * h]
+    res = arap_flatten(pts, faces, init)
+    extent = np.ptp(res.uv, axis=0)
+    assert max(extent) == pytest.approx(10, rel=0.04)
+    width, raw = leaf_width(res.uv, faces)
+    assert width == pytest.approx(2.0 - 0.1, abs=0.12) and raw >= width - 1e-9
+
+
+def test_non_manifold_mesh_is_refused() -> None:
+    faces = np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]])
+    with pytest.raises(TraitError, match="non-manifold"):
+        check_manifold(faces)
+
+
+def test_stem_length_and_rules() -> None:
+    rng = np.random.default_rng(7)
+    z = rng.random(20000) * 30
+    th = rng.random(20000) * 2 * np.pi
+    stem = np.stack([0.25 * np.cos(th), 0.25 * np.sin(th), z], 1)
+    row = compute_traits(stem, "Stem", "cm")
+    assert row["length"] == pytest.approx(30, rel=0.01)
+    assert "volume" not in row and "width" not in row
+    grain = compute_traits(ellipsoid_surface(0.35, 0.15, 0.1, 6000, rng), "grain", "cm")
+    assert grain["volume"] == pytest.approx(4 / 3 * np.pi * 0.35 * 0.15 * 0.1, rel=0.12)
+    assert grain["volume_voxels"] > 0 and "length" not in grain
+    other = compute_traits(ellipsoid_surface(1, 0.5, 0.5, 6000, rng), "pot", "cm")
+    assert {"volume", "area", "length"} <= set(other)
+
+
+def test_degenerate_inputs_give_empty_values_and_notes() -> None:
+    rng = np.random.default_rng(8)
+    few = compute_traits(rng.random((5, 3)), "leaf", "cm")
+    assert "length" not in few and "too few" in few["note"]
+    line = np.stack([np.linspace(0, 10, 500), np.zeros(500), np.zeros(500)], 1)
+    flat_line = compute_traits(line, "grain", "cm")
+    assert "volume" not in flat_line and "degenerate" in flat_line["note"]
+    leaf_line = compute_traits(line, "leaf", "cm")
+    assert "width" not in leaf_line and "area" not in leaf_line and leaf_line["note"]
+    nan = ellipsoid_surface(0.35, 0.15, 0.1, 3000, rng)
+    nan[:10] = np.nan
+    row = compute_traits(nan, "grain", "cm")
+    assert "dropped 10 non-finite" in row["note"] and row["volume"] > 0
+    all_nan = compute_traits(np.full((50, 3), np.nan), "leaf", "cm")
+    assert "length" not in all_nan and all_nan["note"]
+
+
+def _write_export(tmp_path: Path) -> Path:
+    rng = np.random.default_rng(9)
+    leaf = rectangle(12, 1.0, 300, rng) + [0, 0, 5]
+    grain = ellipsoid_surface(0.35, 0.15, 0.1, 3000, rng) + [3, 3, 3]
+    stem = np.stack([0.2 * np.cos(t := rng.random(6000) * 6.3), 0.2 * np.sin(t), rng.random(6000) * 20], 1) + [-3, 0, 0]
+    pts = np.vstack([leaf, grain, stem, rng.random((100, 3)) * 30])
+    inst = np.concatenate([np.full(len(leaf), 1), np.full(len(grain), 2), np.full(len(stem), 3), np.zeros(100)]).astype(np.int32)
+    targets = [{"id": 1, "label": "leaf"}, {"id": 2, "label": "grain"}, {"id": 3, "label": "stem"},
+               {"id": 4, "label": "panicle"}]
+    return write_instances(tmp_path / "export", pts, np.full((len(pts), 3), 90, np.uint8), inst,
+                           np.ones(len(pts), np.float32), targets, "cm")
+
+
+def _run_cli(args: list) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ipens_plugin.traits.cli", *args], capture_output=True, text=True,
+                          timeout=240)
+
+
+def test_ipens_traits_command_on_export_and_folder(tmp_path: Path) -> None:
+    out = _write_export(tmp_path)
+    res = _run_cli([str(out / "instances.ply"), "--output", str(tmp_path / "traits.csv"), "--quiet"])
+    assert res.returncode == 0, res.stderr
+    with open(tmp_path / "traits.csv") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames[: len(REQUIRED_COLUMNS)] == REQUIRED_COLUMNS
+        assert reader.fieldnames == COLUMNS
+        rows = {int(r["id"]): r for r in reader}
+    assert rows[1]["label"] == "leaf" and rows[1]["units"] == "cm"
+    assert float(rows[1]["length"]) == pytest.approx(12, rel=0.03)
+    assert float(rows[1]["area"]) == pytest.approx(12, rel=0.08)
+    assert rows[1]["volume"] == ""
+    assert float(rows[2]["volume"]) == pytest.approx(4 / 3 * np.pi * 0.35 * 0.15 * 0.1, rel=0.15)
+    assert float(rows[3]["length"]) == pytest.approx(20, rel=0.02)
+    assert rows[4]["n_points"] == "0" and rows[4]["volume"] == "" and "too few" in rows[4]["note"]
+    # exists -> refused with exit code 2; the per-instance folder gives the same figures
+    res = _run_cli([str(out / "instances.ply"), "--output", str(tmp_path / "traits.csv"), "--quiet"])
+    assert res.returncode == 2 and "exists" in res.stderr
+    res = _run_cli([str(out / "instances"), "--output", str(tmp_path / "t2.csv"), "--quiet"])
+    assert res.returncode == 0, res.stderr
+    with open(tmp_path / "t2.csv") as f:
+        rows2 = {int(r["id"]): r for r in csv.DictReader(f)}
+    assert rows2[1]["length"] == rows[1]["length"] and rows2[2]["volume"] == rows[2]["volume"]
+    res = _run_cli([str(tmp_path / "missing.ply"), "--output", str(tmp_path / "t3.csv")])
+    assert res.returncode == 2 and "no such" in res.stderr
