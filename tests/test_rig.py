@@ -1,8 +1,8 @@
 """The capture rig (`ipens-rig`): pose conventions, alignment, orbit fitting, key frames, and real SfM runs.
 
-The SfM cases run pycolmap for real on small rendered orbits (24 frames at 320x240): a ray-cast
-textured room (exact poses and depth, `ipens_plugin.rig.boxscene`) and, when it is present,
-the team's scene generator (`ipens_plugin.synth`).
+The SfM cases run pycolmap for real on small rendered orbits (24 frames at 320x240): the team's
+scene generator (`ipens_plugin.synth`, rendered as a video) for the pose and scale targets, and
+a ray-cast textured room (`ipens_plugin.rig.boxscene`, exact depth) for RealSense recordings.
 """
 
 from __future__ import annotations
@@ -166,41 +166,59 @@ def box_orbit():
 
 
 def write_video(path: Path, frames, fps: float) -> None:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (W, H))
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
     assert writer.isOpened()
     for f in frames:
         writer.write(f)
     writer.release()
 
 
-def check_poses(out: Path, truth: np.ndarray, source_frames=None):
-    data = load_dataset_frames(out)
-    meta = json.loads((out / "transforms.json").read_text())
-    sel = truth if source_frames is None else truth[source_frames]
-    cmp = compare_poses(data.c2w, sel)
-    return data, meta, cmp
-
-
-def test_process_video_with_orbit_radius(box_orbit, tmp_path: Path):
-    """A 12 fps video with every other frame blurred, key frames at 6 fps: the sharp frames, posed, in cm."""
-    poses, frames, _ = box_orbit
+@pytest.fixture(scope="module")
+def synth_video_run(tmp_path_factory):
+    """An ipens-synth rice scene (24 views, 320x240, cm) as a 12 fps video, every other frame blurred;
+    processed at 6 fps with the true orbit radius as the scale source."""
+    generate = pytest.importorskip("ipens_plugin.synth.generate")
+    tmp = tmp_path_factory.mktemp("synth")
+    scene = generate.generate_scene(tmp / "scene", "rice", 0, N_VIEWS, W, H)
+    truth = load_dataset_frames(scene)
+    images = [cv2.imread(str(truth.image_path(k))) for k in range(len(truth))]
     video = []
-    for img in frames:
+    for img in images:
         video += [img, cv2.GaussianBlur(img, (0, 0), 4.0)]
-    write_video(tmp_path / "orbit.avi", video, 12.0)
-    out = tmp_path / "ds"
-    assert main(["process", str(tmp_path / "orbit.avi"), str(out), "--orbit-radius", str(RADIUS), "--units", "cm"]) == 0
-    data, meta, cmp = check_poses(out, poses)
-    assert len(data) == N_VIEWS and meta["units"] == "cm"
-    assert np.median(cmp.rotation_error_deg) < 1.0
-    assert np.median(cmp.translation_error) < 0.02
+    write_video(tmp / "orbit.avi", video, 12.0)
+    radius = fit_circle_3d(truth.c2w[:, :3, 3]).radius
+    out = tmp / "ds"
+    code = main(["process", str(tmp / "orbit.avi"), str(out), "--orbit-radius", f"{radius:.6f}", "--units", "cm"])
+    return code, out, truth, images
+
+
+def test_synth_video_poses_and_scale(synth_video_run):
+    """Targets of issue 8: all frames registered, median rotation error <= 1 deg, median translation error
+    <= 2 % of the orbit radius, scale within 2 %; and the sharp frame of each pair was kept."""
+    code, out, truth, images = synth_video_run
+    assert code == 0
+    data = load_dataset_frames(out)
+    assert len(data) == len(truth) and data.units == "cm"
+    cmp = compare_poses(data.c2w, truth.c2w)
+    assert np.median(cmp.rotation_error_deg) <= 1.0
+    assert np.median(cmp.translation_error) <= 0.02
     assert cmp.scale == pytest.approx(1.0, abs=0.02)
-    # Orbit frame: the recovered cameras are the true ones (origin at the look-at point, z up, x to camera 0).
-    np.testing.assert_allclose(data.c2w[:, :3, 3], poses[:, :3, 3], atol=0.05 * RADIUS)
-    assert data.intrinsics[0, 0] == pytest.approx(F, rel=0.02)
+    assert data.intrinsics[0, 0] == pytest.approx(truth.intrinsics[0, 0], rel=0.02)
     for k in range(len(data)):
-        img = cv2.imread(str(data.image_path(k)))
-        assert img.shape == (H, W, 3) and cv2.absdiff(img, frames[k]).mean() < 6  # the sharp frame, not a blurred one
+        assert cv2.absdiff(cv2.imread(str(data.image_path(k))), images[k]).mean() < 4  # sharp, not blurred
+    # Orbit frame: +z is the orbit normal (the orbit is flat in z), the cameras look down at the origin.
+    assert np.all(data.c2w[:, 2, 3] > 0)
+    assert np.ptp(data.c2w[:, 2, 3]) < 0.02 * cmp.radius
+
+
+def test_nerfstudio_reads_the_dataset(synth_video_run):
+    code, out, truth, _ = synth_video_run
+    assert code == 0
+    nerfstudio_parser = pytest.importorskip("nerfstudio.data.dataparsers.nerfstudio_dataparser")
+    parsed = nerfstudio_parser.NerfstudioDataParserConfig(data=out, eval_mode="all").setup().get_dataparser_outputs("train")
+    assert len(parsed.image_filenames) == len(truth)
+    assert float(parsed.cameras.fx[0]) == pytest.approx(load_dataset_frames(out).intrinsics[0, 0])
 
 
 def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
@@ -211,7 +229,7 @@ def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
     rec = tmp_path / "orbit.db3"
     write_recording(rec, frames, [d / 100.0 for d in depths], F, F, W / 2, H / 2, fps=6)
     out = tmp_path / "ds"
-    assert main(["process", str(rec), str(out)]) == 0
+    assert main(["process", str(rec), str(out), "--max-num-features", "2048"]) == 0
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["units"] == "cm" and meta["ipens_rig"]["scale_source"].startswith("depth")
     data = load_dataset_frames(out)
@@ -221,22 +239,22 @@ def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
     assert np.median(cmp.rotation_error_deg) < 1.0
     assert np.median(cmp.translation_error) < 0.02
     assert cmp.scale == pytest.approx(1.0, abs=0.02)
+    np.testing.assert_allclose(data.c2w[:, :3, 3], poses[:, :3, 3], atol=0.02 * RADIUS)
 
 
-def test_nerfstudio_reads_the_dataset(box_orbit, tmp_path: Path):
-    """No scale source: "units": "unit"; and nerfstudio's own dataparser loads the result."""
-    poses, frames, _ = box_orbit
+def test_image_folder_without_scale_source_is_in_units(box_orbit, tmp_path: Path):
+    _, frames, _ = box_orbit
     folder = tmp_path / "imgs"
     folder.mkdir()
-    for k, img in enumerate(frames):
+    for k, img in enumerate(frames[:12]):
         cv2.imwrite(str(folder / f"{k:03d}.jpg"), img)
     out = tmp_path / "ds"
-    assert main(["process", str(folder), str(out)]) == 0
+    res = run_cli("process", str(folder), str(out), "--max-num-features", "2048")
+    assert res.returncode == 0, res.stderr
+    assert "no scale source" in res.stdout
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["units"] == "unit" and meta["ipens_rig"]["scale_source"] == "none"
-    nerfstudio_parser = pytest.importorskip("nerfstudio.data.dataparsers.nerfstudio_dataparser")
-    parsed = nerfstudio_parser.NerfstudioDataParserConfig(data=out, eval_mode="all").setup().get_dataparser_outputs("train")
-    assert len(parsed.image_filenames) == N_VIEWS
+    assert len(meta["frames"]) == 12
 
 
 # --- bad input -------------------------------------------------------------------------------------
@@ -274,20 +292,20 @@ def test_too_few_frames_and_non_empty_output(box_orbit, tmp_path: Path):
     assert (taken / "keep.txt").read_text() == "mine"
 
 
-def test_sfm_registering_under_half_fails_and_leaves_nothing(box_orbit, tmp_path: Path):
-    """10 orbit frames among 14 unrelated noise images: at most 10 of 24 register, under half."""
+def test_sfm_registering_under_half_fails_and_leaves_nothing(box_orbit, tmp_path: Path, capsys):
+    """10 orbit frames among 14 blank ones: at most 10 of 24 register, under half."""
     _, frames, _ = box_orbit
-    rng = np.random.default_rng(5)
     folder = tmp_path / "imgs"
     folder.mkdir()
     for k in range(N_VIEWS):
         if k < 10:
             img = frames[k]
         else:
-            img = cv2.resize(rng.integers(0, 255, (H // 4, W // 4, 3), dtype=np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+            img = np.full((H, W, 3), 90 + 5 * k, np.uint8)  # a blank wall: nothing to match
         cv2.imwrite(str(folder / f"{k:03d}.png"), img)
     out = tmp_path / "ds"
-    assert main(["process", str(folder), str(out), "--min-relative-sharpness", "0"]) == 2
+    assert main(["process", str(folder), str(out), "--min-relative-sharpness", "0", "--max-num-features", "1024"]) == 2
+    assert "registered only" in capsys.readouterr().err
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["imgs"]
 
