@@ -13,7 +13,7 @@ from ipens_plugin.dataset import load_dataset_frames
 from ipens_plugin.prompts import load_prompts
 from ipens_plugin.synth import generate_scene, organs
 from ipens_plugin.synth.cli import SynthArgs, main
-from ipens_plugin.synth.generate import build, read_surface_ply
+from ipens_plugin.synth.generate import build_scene, read_surface_ply
 from ipens_plugin.synth.plant import build_plant
 
 FRAMES, W, H = 12, 128, 96
@@ -92,7 +92,7 @@ def test_gt_surface_projects_onto_its_masks(tmp_path: Path) -> None:
     w, h = 320, 240
     root = generate_scene(tmp_path / "wide", "rice", 3, 4, w, h)
     frames = load_dataset_frames(root)
-    _, renderer, _, _ = build("rice", 3, 4, w, h)
+    _, renderer, _, _ = build_scene("rice", 3, 4, w, h)
     pts, _, inst = read_surface_ply(root / "gt" / "surface.ply")
     keep = inst > 0
     pts, inst = pts[keep].astype(np.float64), inst[keep]
@@ -188,3 +188,20 @@ def test_cli_refuses_non_empty_output(tmp_path: Path, capsys: pytest.CaptureFixt
     assert main(SynthArgs(out=out, species="wheat", seed=1, frames=4, width=32, height=24, overwrite=True)) == 0
     assert not (out / "keep.txt").exists() and (out / "transforms.json").is_file()
     assert [p.name for p in tmp_path.iterdir()] == ["scene"]
+
+
+def test_texture_lookup_is_bilinear_for_many_points() -> None:
+    """A full-size frame looks up far more than 32767 texels at once (cv2.remap's row limit)."""
+    from ipens_plugin.synth import noise
+
+    rng = np.random.default_rng(0)
+    image = rng.random((64, 48, 3)).astype(np.float32)
+    uv = rng.random((70_001, 2))
+    got = noise.sample_bilinear(image, uv)
+    x, y = uv[:, 0] * 47, uv[:, 1] * 63
+    x0, y0 = np.minimum(x.astype(int), 46), np.minimum(y.astype(int), 62)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    want = (image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx) * (1 - fy) + \
+        (image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx) * fy
+    assert got.shape == (70_001, 3)
+    assert np.abs(got - want).max() < 1.0 / 16

@@ -95,7 +95,7 @@ def _swap_into_place(tmp: Path, out_dir: Path) -> None:
         os.replace(tmp, out_dir)
 
 
-def build(species: str, seed: int, frames: int, width: int, height: int) -> Tuple[Plant, Renderer, Camera, np.ndarray]:
+def build_scene(species: str, seed: int, frames: int, width: int, height: int) -> Tuple[Plant, Renderer, Camera, np.ndarray]:
     """The scene of (species, seed) without writing anything: plant, renderer, camera, poses [F, 4, 4]."""
     plant_rng, texture_rng, orbit_rng, _, _ = _rngs(seed, 5)
     plant = build_plant(species, plant_rng)
@@ -106,7 +106,7 @@ def build(species: str, seed: int, frames: int, width: int, height: int) -> Tupl
 
 
 def _write_scene(root: Path, species: str, seed: int, frames: int, width: int, height: int, progress: bool) -> None:
-    plant, renderer, camera, poses = build(species, seed, frames, width, height)
+    plant, renderer, camera, poses = build_scene(species, seed, frames, width, height)
     _, _, _, surface_rng, prompt_rng = _rngs(seed, 5)
     (root / "images").mkdir()
     (root / "gt" / "masks").mkdir(parents=True)

@@ -57,10 +57,15 @@ def fbm_3d(
 def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear lookup of float32 `image` [H, W, C] at `uv` [N, 2] in [0, 1] (u along W, v along H)."""
     h, w = image.shape[:2]
-    map_x = (np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)).astype(np.float32).reshape(-1, 1)
-    map_y = (np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)).astype(np.float32).reshape(-1, 1)
-    out = cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(uv), -1)
+    n = len(uv)
+    cols = 1024
+    rows = -(-n // cols)
+    maps = np.zeros((2, rows * cols), dtype=np.float32)  # cv2.remap wants < 32767 rows
+    maps[0, :n] = np.clip(uv[:, 0], 0.0, 1.0) * (w - 1)
+    maps[1, :n] = np.clip(uv[:, 1], 0.0, 1.0) * (h - 1)
+    out = cv2.remap(image, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols),
+                    interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n]
 
 
 def sample_trilinear(volume: np.ndarray, points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

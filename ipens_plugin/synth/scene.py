@@ -127,20 +127,22 @@ def project(points: np.ndarray, c2w: np.ndarray, cam: Camera) -> Tuple[np.ndarra
 
 def orbit_cameras(plant: Plant, cam: Camera, frames: int, rng: np.random.Generator,
                   elevation_deg: float = 12.0) -> np.ndarray:
-    """[frames, 4, 4] camera-to-world on a circle around the plant, far enough to keep it in view."""
+    """[frames, 4, 4] camera-to-world on a 360 degree orbit around the plant, far enough to keep it in view."""
     verts = plant.plant_vertices()
     lo, hi = verts.min(0), verts.max(0)
     target = np.array([0.0, 0.0, 0.5 * (lo[2] + hi[2])])
     start = rng.uniform(0.0, 2 * np.pi)
     angles = start + 2 * np.pi * np.arange(frames) / frames
-    elev = np.radians(elevation_deg)
+    # a robot arm's orbit is not perfectly level: a gentle +-3 degree wave in elevation also
+    # breaks the focal-length / tilt ambiguity a perfectly planar orbit leaves to SfM
+    elev = np.radians(elevation_deg + 3.0 * np.sin(2.0 * (angles - start) + rng.uniform(0, 2 * np.pi)))
     margin = 4.0
     subset = verts[:: max(1, len(verts) // 4000)]
     radius = 55.0
     for _ in range(40):
         poses = []
-        for a in angles:
-            eye = target + radius * np.array([np.cos(a) * np.cos(elev), np.sin(a) * np.cos(elev), np.sin(elev)])
+        for a, e in zip(angles, elev):
+            eye = target + radius * np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])
             poses.append(look_at(eye, target))
         fits = True
         for c2w in poses[:: max(1, frames // 24)]:
