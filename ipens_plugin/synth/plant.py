@@ -182,7 +182,7 @@ def build_plant(species: str, rng: np.random.Generator) -> Plant:
         stem = og.make_stem(rng, species, base=base, direction=direction, length=main_len * scale)
         stem_organ = PlantOrgan(0, stem, _jitter(rng, ALBEDO[species]["stem"]), t)
         stems.append(stem_organ)
-        n_leaves = int(rng.integers(2, 4))
+        n_leaves = int(rng.integers(2, 4) if species == "rice" else rng.integers(3, 5))
         nodes = np.sort(rng.uniform(0.18, 0.8, n_leaves))
         first_side = rng.uniform(-0.6, 0.6)
         for k, frac in enumerate(nodes):

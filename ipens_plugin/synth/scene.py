@@ -220,13 +220,10 @@ class Renderer:
         h, w = cam.height, cam.width
         offsets = (np.arange(supersample) + 0.5) / supersample
         jj, ii = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-        sub = [(ii + ox, jj + oy) for oy in offsets for ox in offsets]
-        colour = np.zeros((h * w, 3), dtype=np.float32)
-        eye = c2w[:3, 3]
-        for px, py in sub:
-            hits, dirs = self._cast_pixels(px, py, c2w, cam)
-            colour += self._shade(hits, dirs, eye)
-        colour /= len(sub)
+        px = np.stack([ii + ox for oy in offsets for ox in offsets])
+        py = np.stack([jj + oy for oy in offsets for ox in offsets])
+        hits, dirs = self._cast_pixels(px, py, c2w, cam)
+        colour = self._shade(hits, dirs, c2w[:3, 3]).reshape(len(px), h * w, 3).mean(axis=0)
         centre_hits, _ = self._cast_pixels(ii + 0.5, jj + 0.5, c2w, cam)
         prim = centre_hits["primitive_ids"].astype(np.int64)
         valid = prim < len(self.faces)
