@@ -33,9 +33,8 @@ def test_deterministic_for_a_seed(rice_scene: Path, tmp_path: Path) -> None:
     first, second = _files(rice_scene), _files(again)
     assert first.keys() == second.keys()
     assert all(first[k] == second[k] for k in first), [k for k in first if first[k] != second[k]]
-    other = build_plant("rice", np.random.default_rng(4))
-    assert len(other.organs) != len(build_plant("rice", np.random.default_rng(3)).organs) or not np.allclose(
-        other.plant_vertices()[:10], build_plant("rice", np.random.default_rng(3)).plant_vertices()[:10])
+    assert build_plant("rice", np.random.default_rng(3)).instances() != \
+        build_plant("rice", np.random.default_rng(4)).instances()
 
 
 def test_files_follow_the_contracts(rice_scene: Path) -> None:
