@@ -8,7 +8,8 @@ convention of transforms.json (x right, y up, looking down -z).
 
 Rendering (`Renderer.render`) casts rays with Open3D's `RaycastingScene`: colour is the
 mean of a 2x2 grid of sub-pixel rays, shaded Lambert + ambient under fixed lights (so a
-surface looks the same from every view, as under the booth's lamps); the instance mask
+surface looks the same from every view, as under the booth's lamps), with the plant and
+pot casting shadows of the key light; the instance mask
 comes from the single ray through each pixel centre (pixel (i, j) spans [i, i+1) x
 [j, j+1), its centre ray passes through (i + 0.5, j + 0.5)).
 """
@@ -35,6 +36,8 @@ LIGHTS = [  # (direction towards the light, intensity)
     (np.array([0.2, 0.6, -0.4]), 0.12),
 ]
 AMBIENT = 0.32
+SHADOW_KEEP = 0.25
+"""Share of the key light that reaches a point in the plant's or pot's shadow (soft bounce light)."""
 
 WALL_PALETTE = np.array([
     [0.78, 0.46, 0.36], [0.36, 0.42, 0.66], [0.88, 0.80, 0.74], [0.26, 0.23, 0.27], [0.62, 0.35, 0.55],
@@ -193,6 +196,14 @@ class Renderer:
         self.scene.add_triangles(
             o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.faces.astype(np.uint32))
         )
+        n_booth = len(bv)
+        self.shadow_scene = o3d.t.geometry.RaycastingScene()
+        self.shadow_scene.add_triangles(
+            o3d.core.Tensor(self.vertices[n_booth:].astype(np.float32)),
+            o3d.core.Tensor((self.faces[len(bf):] - n_booth).astype(np.uint32)),
+        )
+        key = LIGHTS[0][0]
+        self.key_light = (key / np.linalg.norm(key)).astype(np.float32)
         self.light_matrix = np.stack([i * d / np.linalg.norm(d) for d, i in LIGHTS], axis=1).astype(np.float32)
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
@@ -255,6 +266,11 @@ class Renderer:
         normal[facing] *= -1.0
         light = normal @ self.light_matrix
         np.maximum(light, 0.0, out=light)
+        lit = light[:, 0] > 0
+        origins = points[lit] + 0.02 * normal[lit]
+        rays = np.concatenate([origins, np.broadcast_to(self.key_light, origins.shape)], -1)
+        shadowed = self.shadow_scene.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(rays))).numpy()
+        light[np.flatnonzero(lit)[shadowed], 0] *= SHADOW_KEEP
         shade = AMBIENT + light.sum(axis=1)
         out[valid] = self.surface_colour(points, tri) * shade[:, None]
         return out
