@@ -6,7 +6,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -17,10 +17,11 @@ from ipens_plugin.synth.generate import SynthError, generate_scene
 class SynthArgs:
     """Render a procedural potted rice or wheat plant with ground truth (CONTRACTS §6)."""
 
-    out: tyro.conf.Positional[Path]
+    out: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="OUT")]
     """Output folder (must be empty or absent unless --overwrite)."""
     species: Literal["rice", "wheat"] = "rice"
     seed: int = 0
+    """Same seed (and sizes), byte-identical scene."""
     frames: int = 60
     """Images on the 360 degree orbit."""
     width: int = 320
