@@ -3,17 +3,17 @@
 A rear frame looks at the plant from behind the reference frame: its horizontal mirror
 resembles the reference more than the frame itself does, so `s_mirror - s_raw` (SSIM of the
 mirrored and of the raw frame against the reference) exceeds a threshold. Every frame is
-converted to grey and down-scaled first, and the frames are processed in parallel.
+down-scaled and converted first, and the frames are processed in parallel (threads; OpenCV
+releases the GIL).
 
-The paper's booth has plain walls. Behind textured walls (which structure from motion needs)
-a whole-frame SSIM is dominated by the background, which is a different part of the wall in
-every frame, and the signal is lost. With `region="plant"` (the default) the comparison is
-restricted to the plant: vegetation pixels are found by the normalised excess-green index
-2g - r - b with one Otsu threshold over all frames; every image is cropped to the union
-bounding box of the plant masks (and their mirrors, so that the crop is symmetric and
-mirroring commutes with cropping), non-plant pixels are zeroed, and the SSIM map is averaged
-only over the (slightly dilated) union of the two plant masks being compared.
-`region="full"` is the paper's whole-frame comparison.
+The paper's booth has plain walls, and its whole-frame grey SSIM is `region="full"`. Behind
+textured walls (which structure from motion needs) a whole-frame SSIM is dominated by the
+background, a different stretch of wall in every frame, and the signal is lost. With
+`region="plant"` (the default) only the plant is compared: vegetation pixels by the
+normalised excess-green index 2g - r - b above one Otsu threshold over all frames, kept
+where they stay green along the orbit, cropped to the plant's box and compared as coarse
+soft silhouettes, the score averaged over references around the given one (see
+`rear_scores`). docs/autoprompt.md explains the choices.
 
 Frame indices are 0-based indices into the `frames` list of transforms.json.
 """
@@ -182,19 +182,20 @@ def read_small_frame(
 
 
 def ssim_map(a: np.ndarray, b: np.ndarray, sigma: float = 1.5, data_range: float = 1.0) -> np.ndarray:
-    """Per-pixel SSIM (Wang et al. 2004) of two float32 images with a Gaussian window.
+    """Per-pixel SSIM (Wang et al. 2004) of float32 images [h, w] or stacks [h, w, C] (C <= 512).
 
-    Window: sigma 1.5, 11 taps (truncated at 3.5 sigma), reflected borders, population
-    (co)variances; the same definition as scikit-image's
-    `structural_similarity(gaussian_weights=True, use_sample_covariance=False)`.
+    Gaussian window: sigma 1.5, 11 taps (truncated at 3.5 sigma), reflected borders,
+    population (co)variances; the same definition as scikit-image's
+    `structural_similarity(gaussian_weights=True, use_sample_covariance=False)`. Stacks ride
+    in the channel axis of OpenCV's filter, so one call blurs a whole stack.
     """
-    a = np.asarray(a, dtype=np.float32)
-    b = np.asarray(b, dtype=np.float32)
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    b = np.ascontiguousarray(b, dtype=np.float32)
     radius = int(3.5 * sigma + 0.5)
     ksize = (2 * radius + 1, 2 * radius + 1)
 
     def blur(x: np.ndarray) -> np.ndarray:
-        return cv2.GaussianBlur(x, ksize, sigma, borderType=cv2.BORDER_REFLECT)
+        return cv2.GaussianBlur(x, ksize, sigma, borderType=cv2.BORDER_REFLECT).reshape(x.shape)
 
     c1 = (0.01 * data_range) ** 2
     c2 = (0.03 * data_range) ** 2
@@ -206,23 +207,24 @@ def ssim_map(a: np.ndarray, b: np.ndarray, sigma: float = 1.5, data_range: float
     return ((2.0 * mu_ab + c1) * (2.0 * cov + c2)) / ((mu_aa + mu_bb + c1) * (var_a + var_b + c2))
 
 
-def ssim(
-    a: np.ndarray, b: np.ndarray, weights: Optional[np.ndarray] = None, sigma: float = 1.5, data_range: float = 1.0
-) -> float:
-    """Mean SSIM of two images; with `weights`, the weighted mean of the SSIM map.
-
-    Without weights the mean skips a border of the window radius, as scikit-image does.
-    """
+def ssim(a: np.ndarray, b: np.ndarray, sigma: float = 1.5, data_range: float = 1.0) -> float:
+    """Mean SSIM of two [h, w] images, skipping a border of the window radius as scikit-image does."""
     smap = ssim_map(a, b, sigma=sigma, data_range=data_range)
-    if weights is None:
-        pad = int(3.5 * sigma + 0.5)
-        inner = smap[pad:-pad, pad:-pad] if min(smap.shape) > 2 * pad else smap
-        return float(inner.mean())
-    w = np.asarray(weights, dtype=np.float32)
-    total = float(w.sum())
-    if total <= 0:
-        return float(smap.mean())
-    return float((smap * w).sum() / total)
+    pad = int(3.5 * sigma + 0.5)
+    inner = smap[pad:-pad, pad:-pad] if min(smap.shape) > 2 * pad else smap
+    return float(inner.mean())
+
+
+def batch_ssim(ref: np.ndarray, stack: np.ndarray, sigma: float = 1.5, data_range: float = 1.0) -> np.ndarray:
+    """[F] SSIM of `ref` [h, w] against every image of `stack` [h, w, F], whole maps averaged
+    (the images compared here are small, a border would be most of them)."""
+    out = []
+    for start in range(0, stack.shape[2], MAX_CHANNELS):
+        chunk = stack[:, :, start : start + MAX_CHANNELS]
+        refs = np.repeat(ref[:, :, None], chunk.shape[2], axis=2)
+        smap = ssim_map(refs, chunk, sigma=sigma, data_range=data_range)
+        out.append(smap.reshape(-1, chunk.shape[2]).mean(axis=0))
+    return np.concatenate(out).astype(np.float64)
 
 
 # --- Algorithm 2 ----------------------------------------------------------------------------
@@ -299,34 +301,6 @@ def silhouettes(masks: Sequence[np.ndarray], box: Tuple[int, int, int, int], lon
     )
 
 
-def batch_ssim(ref: np.ndarray, stack: np.ndarray, sigma: float = 1.5, data_range: float = 1.0) -> np.ndarray:
-    """[F] mean SSIM of `ref` [h, w] against every image of `stack` [h, w, F] (whole maps averaged).
-
-    Frames ride in the channel axis of OpenCV's filters, so one call blurs them all.
-    """
-    radius = int(3.5 * sigma + 0.5)
-    ksize = (2 * radius + 1, 2 * radius + 1)
-    c1 = (0.01 * data_range) ** 2
-    c2 = (0.03 * data_range) ** 2
-    out = []
-    for start in range(0, stack.shape[2], MAX_CHANNELS):
-        b = np.ascontiguousarray(stack[:, :, start : start + MAX_CHANNELS])
-        a = np.repeat(ref[:, :, None], b.shape[2], axis=2)
-
-        def blur(x: np.ndarray) -> np.ndarray:
-            y = cv2.GaussianBlur(x, ksize, sigma, borderType=cv2.BORDER_REFLECT)
-            return y.reshape(x.shape)
-
-        mu_a, mu_b = blur(a), blur(b)
-        mu_ab = mu_a * mu_b
-        var_a = blur(a * a) - mu_a * mu_a
-        var_b = blur(b * b) - mu_b * mu_b
-        cov = blur(a * b) - mu_ab
-        smap = ((2 * mu_ab + c1) * (2 * cov + c2)) / ((mu_a * mu_a + mu_b * mu_b + c1) * (var_a + var_b + c2))
-        out.append(smap.reshape(-1, b.shape[2]).mean(axis=0))
-    return np.concatenate(out).astype(np.float64)
-
-
 def reference_offsets(n_frames: int, span_deg: float = REFERENCE_SPAN_DEG, count: int = N_REFERENCES) -> List[int]:
     """Frame offsets of the references averaged around the given one (evenly spaced over +-span)."""
     if count <= 1 or span_deg <= 0:
@@ -366,6 +340,8 @@ def rear_scores(
         return s_mirror - s_raw, "full"
 
     stable = stable_masks(masks)
+    if not any(m.any() for m in stable):
+        stable = masks
     box = symmetric_box(plant_region(stable), margin_px=max(2, round(0.02 * max(masks[0].shape))))
     levels = [silhouettes(stable, box, side) for side in scales_px]
     offsets = reference_offsets(n, reference_span_deg, n_references)

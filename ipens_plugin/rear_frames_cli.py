@@ -11,7 +11,7 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional, Sequence
+from typing import Annotated, Literal, Optional, Sequence
 
 import tyro
 from tqdm import tqdm
@@ -24,7 +24,7 @@ from ipens_plugin.rear_frames import DEFAULT_MAX_SIDE_PX, DEFAULT_RELATIVE, DEFA
 class RearFramesArgs:
     """Find the rear frames of a 360-degree orbit (SSIM of mirrored frames, paper Algorithm 2)."""
 
-    data: tyro.conf.Positional[Path]
+    data: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="DATA")]
     """Dataset folder (transforms.json + images)."""
     reference: int = 0
     """Front reference frame (index into transforms.json frames)."""

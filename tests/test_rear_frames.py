@@ -63,6 +63,8 @@ def test_ssim_matches_scikit_image():
         data_range=1.0, full=True,
     )[1]
     assert batched[2] == pytest.approx(float(mirrored.mean()), abs=1e-4)
+    many = np.repeat(stack[:, :, :1], 530, axis=2)  # more than OpenCV's 512 channels
+    assert np.allclose(batch_ssim(a, many), batched[0], atol=1e-6)
 
 
 def test_excess_green_and_otsu():

@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Sequence
+from typing import Annotated, Dict, Iterator, List, Literal, Optional, Sequence, Tuple
 
 import cv2
 import tyro
@@ -29,7 +29,7 @@ class AutopromptError(ValueError):
 class AutopromptArgs:
     """Write a prompts file from YOLOv11-seg detections on key frames (positive-negative-positive points)."""
 
-    data: tyro.conf.Positional[Path]
+    data: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="DATA")]
     """Dataset folder (transforms.json + images)."""
     model: Path
     """YOLOv11-seg model exported to ONNX (`yolo export model=best.pt format=onnx`)."""
@@ -92,22 +92,32 @@ def run(args: AutopromptArgs) -> int:
     frames = parse_frames(args.frames, len(dataset))
     model = YoloSegModel(args.model)
     names = class_names(model, args.names)
-    detections: Dict[int, Sequence[Detection]] = {}
-    for index in tqdm(frames, desc="ipens-autoprompt", unit="frame", disable=len(frames) < 2):
-        path = dataset.image_path(index)
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise AutopromptError(f"cannot read image {path} of frame {index}")
-        detections[index] = model.predict(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), conf=args.conf, iou=args.iou, max_det=args.max_det)
+    counts: Dict[int, int] = {}
+
+    def detect() -> Iterator[Tuple[int, List[Detection]]]:
+        for index in tqdm(frames, desc="ipens-autoprompt", unit="frame", disable=len(frames) < 2):
+            path = dataset.image_path(index)
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if image is None:
+                raise AutopromptError(f"cannot read image {path} of frame {index}")
+            if (image.shape[1], image.shape[0]) != tuple(dataset.sizes_wh[index]):
+                raise AutopromptError(
+                    f"image {path} is {image.shape[1]}x{image.shape[0]}, transforms.json says "
+                    f"{dataset.sizes_wh[index][0]}x{dataset.sizes_wh[index][1]}"
+                )
+            dets = model.predict(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), conf=args.conf, iou=args.iou, max_det=args.max_det)
+            counts[index] = len(dets)
+            yield index, dets
+
     prompts = prompts_from_detections(
-        detections, lambda k: names[k], grid_size=args.grid_size, radius=args.radius, grid_mode=args.grid_mode
+        detect(), lambda k: names[k], grid_size=args.grid_size, radius=args.radius, grid_mode=args.grid_mode
     )
     if not prompts.targets:
         raise AutopromptError(f"no instance above --conf {args.conf} on frames {args.frames}; nothing written")
     # The written document must load as a prompts file of this dataset (CONTRACTS §2).
     parse_prompts(prompts_to_dict(prompts), dataset.file_paths, dataset.sizes_wh)
     save_prompts(args.output, prompts)
-    per_frame = ", ".join(f"frame {i}: {len(detections[i])}" for i in frames)
+    per_frame = ", ".join(f"frame {i}: {counts[i]}" for i in frames)
     print(f"ipens-autoprompt: wrote {len(prompts.targets)} targets to {args.output} ({per_frame})")
     return 0
 
