@@ -25,11 +25,12 @@ def _normalise(field: np.ndarray) -> np.ndarray:
     return np.clip((field - lo) / max(hi - lo, 1e-9), 0.0, 1.0).astype(np.float32)
 
 
-def fbm_2d(rng: np.random.Generator, size: int, base_cells: int = 3, falloff: float = 0.6) -> np.ndarray:
-    """[size, size] float32 in [0, 1]: value noise with octaves from `base_cells` up to ~size/2 cells."""
+def fbm_2d(rng: np.random.Generator, size: int, base_cells: int = 3, falloff: float = 0.6,
+           max_cells: int | None = None) -> np.ndarray:
+    """[size, size] float32 in [0, 1]: value noise with octaves from `base_cells` up to `max_cells` (size/2)."""
     total = np.zeros((size, size), dtype=np.float32)
     cells, amplitude = base_cells, 1.0
-    while cells <= size // 2:
+    while cells <= min(size // 2, max_cells or size):
         lattice = rng.random((cells + 1, cells + 1)).astype(np.float32)
         total += amplitude * cv2.resize(lattice, (size, size), interpolation=cv2.INTER_CUBIC)
         cells *= 2

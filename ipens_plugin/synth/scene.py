@@ -29,6 +29,9 @@ BOOTH_HALF_WIDTH_CM = 100.0
 BOOTH_HEIGHT_CM = 200.0
 TEXTURE_SIZE = 1024
 VERTICAL_FOV_DEG = 55.0
+FINEST_CELLS = 192
+"""Finest noise octave, in cells across a 200 cm booth face (~1 cm): features for SfM at a few
+pixels, nothing sub-pixel that a radiance field could only blur."""
 
 LIGHTS = [  # (direction towards the light, intensity)
     (np.array([0.35, -0.45, 1.0]), 0.55),
@@ -64,11 +67,12 @@ def booth_textures(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np.nda
     faces = []
     for face in range(6):
         palette = FLOOR_PALETTE if face == 0 else WALL_PALETTE
-        fields = np.stack([noise.fbm_2d(rng, size, base_cells=int(rng.integers(2, 5))) for _ in palette], -1)
+        fields = np.stack([noise.fbm_2d(rng, size, base_cells=int(rng.integers(2, 5)), max_cells=FINEST_CELLS)
+                           for _ in palette], -1)
         weights = np.exp(25.0 * (fields - fields.max(-1, keepdims=True)))
         weights /= weights.sum(-1, keepdims=True)
         colour = weights @ palette
-        detail = noise.fbm_2d(rng, size, base_cells=24, falloff=0.85)
+        detail = noise.fbm_2d(rng, size, base_cells=24, falloff=0.85, max_cells=FINEST_CELLS)
         colour *= (0.6 + 0.8 * detail)[..., None]
         faces.append(np.clip(colour, 0.0, 1.0))
     return np.stack(faces).astype(np.float32)
