@@ -31,7 +31,7 @@ Example (the traits benchmark):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -57,13 +57,13 @@ class OrganMesh:
     """[K, 3] centre line (midrib for a leaf, axis for a stem or spike), when it has one."""
 
 
-def _check_species(species: str) -> str:
+def check_species(species: str) -> str:
     if species not in SPECIES:
         raise ValueError(f"species must be one of {SPECIES}, got {species!r}")
     return species
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
+def unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
@@ -94,9 +94,9 @@ def merge_meshes(meshes: Sequence[Tuple[np.ndarray, np.ndarray]]) -> Tuple[np.nd
     return np.concatenate(verts), np.concatenate(faces).astype(np.int64)
 
 
-def _frames_along(points: np.ndarray, first_normal: Optional[np.ndarray] = None) -> Tuple[np.ndarray, ...]:
+def frames_along(points: np.ndarray, first_normal: Optional[np.ndarray] = None) -> Tuple[np.ndarray, ...]:
     """Tangents and rotation-minimising normals/binormals along a polyline [K, 3]."""
-    tangents = _unit(np.gradient(points, axis=0))
+    tangents = unit(np.gradient(points, axis=0))
     normals = np.zeros_like(points)
     n = first_normal if first_normal is not None else np.cross(tangents[0], [0.0, 0.0, 1.0])
     if np.linalg.norm(n) < 1e-6:
@@ -110,7 +110,7 @@ def _frames_along(points: np.ndarray, first_normal: Optional[np.ndarray] = None)
 
 def make_tube(axis_points: np.ndarray, radii: np.ndarray, sides: int = 8, cap: bool = True) -> Tuple[np.ndarray, np.ndarray]:
     """Tube of `sides` facets along `axis_points` [K, 3] with per-point `radii` [K]; capped ends."""
-    t, n, b = _frames_along(axis_points)
+    t, n, b = frames_along(axis_points)
     angles = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
     ring = np.cos(angles)[None, :, None] * n[:, None, :] + np.sin(angles)[None, :, None] * b[:, None, :]
     verts = (axis_points[:, None, :] + radii[:, None, None] * ring).reshape(-1, 3)
@@ -135,16 +135,16 @@ def make_tube(axis_points: np.ndarray, radii: np.ndarray, sides: int = 8, cap: b
 def bent_axis(base: np.ndarray, direction: np.ndarray, bend_towards: np.ndarray, total_bend_rad: float,
               length: float, n: int = 64) -> np.ndarray:
     """[n, 3] planar arc: starts at `base` along `direction`, turns by `total_bend_rad` towards `bend_towards`."""
-    d0 = _unit(np.asarray(direction, dtype=np.float64))
+    d0 = unit(np.asarray(direction, dtype=np.float64))
     side = np.asarray(bend_towards, dtype=np.float64)
     side = side - np.dot(side, d0) * d0
-    side = _unit(side) if np.linalg.norm(side) > 1e-9 else _unit(np.cross(d0, [1.0, 0.0, 0.0]))
+    side = unit(side) if np.linalg.norm(side) > 1e-9 else unit(np.cross(d0, [1.0, 0.0, 0.0]))
     s = np.linspace(0.0, length, n)
     theta = total_bend_rad * s / max(length, 1e-9)
     dirs = np.cos(theta)[:, None] * d0 + np.sin(theta)[:, None] * side
     ds = np.diff(s)
     mid = 0.5 * (dirs[1:] + dirs[:-1])
-    steps = _unit(mid) * ds[:, None]
+    steps = unit(mid) * ds[:, None]
     return np.asarray(base, dtype=np.float64) + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
 
 
@@ -186,7 +186,7 @@ def make_leaf(
     and twists about it. If `min_z` is given, the droop is reduced until the blade stays
     above that height (so leaves do not pierce the pot or soil).
     """
-    shape = LEAF_SHAPE[_check_species(species)]
+    shape = LEAF_SHAPE[check_species(species)]
     length = float(length if length is not None else rng.uniform(*shape["length"]))
     width = float(width if width is not None else rng.uniform(*shape["width"]))
     azimuth = float(azimuth if azimuth is not None else rng.uniform(0.0, 2 * np.pi))
@@ -202,7 +202,7 @@ def make_leaf(
         beta = elevation - droop * t ** 1.3
         heading = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], -1)
         dirs = np.cos(beta)[:, None] * heading + np.sin(beta)[:, None] * Z_UP
-        steps = _unit(0.5 * (dirs[1:] + dirs[:-1])) * np.diff(s)[:, None]
+        steps = unit(0.5 * (dirs[1:] + dirs[:-1])) * np.diff(s)[:, None]
         midrib = base + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
         if min_z is None or midrib[:, 2].min() >= min_z:
             break
@@ -238,7 +238,7 @@ def ellipsoid_mesh(semi_axes: Sequence[float], n_lon: int = 16, n_lat: int = 10)
         np.sin(lat)[:, None] * np.sin(lon)[None, :],
     ], -1).reshape(-1, 3)
     verts = np.concatenate([[[1.0, 0.0, 0.0]], ring, [[-1.0, 0.0, 0.0]]]) * np.array([a, b, c])
-    return verts, orient_outward(verts, _closed_grid_faces(n_lat - 1, n_lon))
+    return verts, orient_outward(verts, closed_grid_faces(n_lat - 1, n_lon))
 
 
 def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -248,7 +248,7 @@ def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return faces[:, [0, 2, 1]] if signed < 0 else faces
 
 
-def _closed_grid_faces(n_rings: int, n_around: int) -> np.ndarray:
+def closed_grid_faces(n_rings: int, n_around: int) -> np.ndarray:
     """Faces of a pole + rings + pole vertex layout (vertex 0 and last are poles)."""
     last = 1 + n_rings * n_around
     j = np.arange(n_around)
@@ -266,9 +266,9 @@ def _closed_grid_faces(n_rings: int, n_around: int) -> np.ndarray:
 
 def _frame_from_axis(axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """3x3 rotation whose first column is `axis`, the others random about it."""
-    x = _unit(np.asarray(axis, dtype=np.float64))
+    x = unit(np.asarray(axis, dtype=np.float64))
     helper = np.array([0.0, 0.0, 1.0]) if abs(x[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    y = _unit(np.cross(x, helper))
+    y = unit(np.cross(x, helper))
     z = np.cross(x, y)
     roll = rng.uniform(0.0, 2 * np.pi)
     y, z = np.cos(roll) * y + np.sin(roll) * z, -np.sin(roll) * y + np.cos(roll) * z
@@ -307,11 +307,11 @@ def make_spike(
     half_t = rng.uniform(0.38, 0.48)
     n_spikelets = int(rng.integers(14, 20))
     nod = np.radians(rng.uniform(5.0, 20.0))
-    d = _unit(np.asarray(direction, dtype=np.float64))
-    bend = _unit(np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.99 else np.array([1.0, 0.0, 0.0]))
+    d = unit(np.asarray(direction, dtype=np.float64))
+    bend = unit(np.cross(d, [0.0, 0.0, 1.0]) if abs(d[2]) < 0.99 else np.array([1.0, 0.0, 0.0]))
     bend_dir = np.cross(bend, d) * rng.choice([-1.0, 1.0])
     axis = bent_axis(np.asarray(base, dtype=np.float64), d, bend_dir, nod, length, n_along + 1)
-    t_axis, n_axis, b_axis = _frames_along(axis)
+    t_axis, n_axis, b_axis = frames_along(axis)
     t = np.linspace(0.0, 1.0, n_along + 1)[1:-1]
     idx = np.arange(1, n_along)
     envelope = np.power(np.sin(np.pi * np.clip(t, 0, 1)), 0.45) * (1.0 - 0.25 * t)
@@ -325,7 +325,7 @@ def make_spike(
             + (radial_w * np.cos(theta)[None, :])[..., None] * n_axis[idx][:, None, :]
             + (radial_t * np.sin(theta)[None, :])[..., None] * b_axis[idx][:, None, :])
     verts = np.concatenate([axis[:1], ring.reshape(-1, 3), axis[-1:]])
-    faces = _closed_grid_faces(len(idx), n_around)
+    faces = closed_grid_faces(len(idx), n_around)
     faces = orient_outward(verts, faces)
     traits = {"volume": mesh_volume(verts, faces)}
     return OrganMesh("panicle", verts, faces, traits, axis=axis)
@@ -348,10 +348,10 @@ def make_stem(
     n: int = 64,
 ) -> OrganMesh:
     """A culm: tapered 8-sided tube from `base` along a gently bent axis. Trait: `length` (axis arc length)."""
-    shape = STEM_SHAPE[_check_species(species)]
+    shape = STEM_SHAPE[check_species(species)]
     length = float(length if length is not None else rng.uniform(35.0, 55.0))
     bend = np.radians(bend_deg if bend_deg is not None else rng.uniform(2.0, 10.0))
-    d = _unit(np.asarray(direction, dtype=np.float64))
+    d = unit(np.asarray(direction, dtype=np.float64))
     outward = np.array([d[0], d[1], 0.0])
     if np.linalg.norm(outward) < 1e-6:
         a = rng.uniform(0, 2 * np.pi)

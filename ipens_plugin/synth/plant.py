@@ -98,14 +98,13 @@ def pot_and_soil(rng: np.random.Generator) -> List[Tuple[np.ndarray, np.ndarray,
     xy = np.stack([radius[:, None] * np.cos(ang)[None], radius[:, None] * np.sin(ang)[None]], -1).reshape(-1, 2)
     bumps = SOIL_Z_CM + 0.12 * rng.standard_normal(len(xy)).clip(-2.0, 2.0)
     soil_v = np.concatenate([[[0.0, 0.0, SOIL_Z_CM]], np.column_stack([xy, bumps])])
-    soil_f = og._closed_grid_faces(rings, around)[: -around]  # pole + rings, no far pole
+    soil_f = og.closed_grid_faces(rings, around)[: -around]  # pole + rings, no far pole
     return [(pot[0], pot[1], POT_ALBEDO), (soil_v, soil_f, SOIL_ALBEDO)]
 
 
 def _annulus(r_out: float, r_in: float, z: float, sides: int) -> Tuple[np.ndarray, np.ndarray]:
     ang = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
-    ring = lambda r: np.stack([r * np.cos(ang), r * np.sin(ang), np.full(sides, z)], -1)  # noqa: E731
-    verts = np.concatenate([ring(r_out), ring(r_in)])
+    verts = np.concatenate([np.stack([r * np.cos(ang), r * np.sin(ang), np.full(sides, z)], -1) for r in (r_out, r_in)])
     j = np.arange(sides)
     j1 = (j + 1) % sides
     faces = np.concatenate([np.stack([j, j1, sides + j1], -1), np.stack([j, sides + j1, sides + j], -1)])
@@ -115,13 +114,13 @@ def _annulus(r_out: float, r_in: float, z: float, sides: int) -> Tuple[np.ndarra
 def _rice_panicle(rng: np.random.Generator, culm: og.OrganMesh) -> Tuple[List, List[og.OrganMesh], float]:
     """Rachis + branches (stem parts) and grains of a drooping rice panicle; returns rachis length too."""
     tip = culm.axis[-1]
-    tangent = og._unit(culm.axis[-1] - culm.axis[-4])
+    tangent = og.unit(culm.axis[-1] - culm.axis[-4])
     heading = rng.uniform(0, 2 * np.pi)
     rachis_len = rng.uniform(14.0, 20.0)
     rachis = og.bent_axis(tip, tangent, np.array([np.cos(heading), np.sin(heading), 0.0]),
                           np.radians(rng.uniform(130.0, 165.0)), rachis_len, 48)
     parts = [og.make_tube(rachis, np.linspace(0.09, 0.05, len(rachis)), sides=6)]
-    t_r, n_r, b_r = og._frames_along(rachis)
+    t_r, n_r, b_r = og.frames_along(rachis)
     n_branches = int(rng.integers(7, 11))
     fractions = np.sort(rng.uniform(0.1, 0.95, n_branches))
     base_len = (2.5 + 4.5 * (1.0 - fractions)) * rng.uniform(0.8, 1.2, n_branches)
@@ -141,7 +140,7 @@ def _rice_panicle(rng: np.random.Generator, culm: og.OrganMesh) -> Tuple[List, L
         branch = og.bent_axis(rachis[k], direction, np.array([0.0, 0.0, -1.0]),
                               np.radians(rng.uniform(30.0, 60.0)), length, 24)
         parts.append(og.make_tube(branch, np.full(len(branch), 0.04), sides=5))
-        t_b, n_b, b_b = og._frames_along(branch)
+        t_b, n_b, b_b = og.frames_along(branch)
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(branch, axis=0), axis=1))])
         for g in range(counts[j]):
             s = length - 0.35 - spacing * g
@@ -149,7 +148,7 @@ def _rice_panicle(rng: np.random.Generator, culm: og.OrganMesh) -> Tuple[List, L
             sign = 1.0 if g % 2 == 0 else -1.0
             roll = rng.uniform(-0.4, 0.4)
             out = sign * (np.cos(roll) * n_b[i] + np.sin(roll) * b_b[i])
-            axis = og._unit(t_b[i] + 0.3 * out)
+            axis = og.unit(t_b[i] + 0.3 * out)
             centre = branch[i] + 0.2 * out + 0.1 * t_b[i]
             grains.append(og.make_grain(rng, centre=centre, axis=axis))
     kept: List[og.OrganMesh] = []
@@ -164,7 +163,7 @@ def _rice_panicle(rng: np.random.Generator, culm: og.OrganMesh) -> Tuple[List, L
 
 def build_plant(species: str, rng: np.random.Generator) -> Plant:
     """A random potted plant of `species` ('rice' or 'wheat'); deterministic for the generator's state."""
-    og._check_species(species)
+    og.check_species(species)
     n_tillers = int(rng.integers(3, 6))
     main_len = rng.uniform(32.0, 44.0) if species == "rice" else rng.uniform(34.0, 46.0)
     base_heading = rng.uniform(0, 2 * np.pi)
@@ -197,7 +196,7 @@ def build_plant(species: str, rng: np.random.Generator) -> Plant:
             stem.traits = {"length": stem.traits["length"] + rachis_len, "culm_length": stem.traits["length"]}
             heads += [PlantOrgan(0, g, _jitter(rng, ALBEDO[species]["grain"], 0.06), t) for g in grains]
         elif species == "wheat":
-            tangent = og._unit(stem.axis[-1] - stem.axis[-4])
+            tangent = og.unit(stem.axis[-1] - stem.axis[-4])
             spike = og.make_spike(rng, base=stem.axis[-1], direction=tangent)
             heads.append(PlantOrgan(0, spike, _jitter(rng, ALBEDO[species]["panicle"], 0.06), t))
     organs = stems + leaves + heads
