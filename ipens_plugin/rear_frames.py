@@ -72,7 +72,8 @@ class RearFrames:
     last: Optional[int]
     """Last rear frame along the orbit (max(frames) unless the run wraps), None when none."""
     scores: np.ndarray
-    """[F] s_mirror - s_raw of every frame (the reference's own is <= 0)."""
+    """[F] s_mirror - s_raw of every frame (in plant mode averaged over references, see
+    `rear_scores`); the reference's own is <= 0."""
     threshold: float
     region: str
     """"plant" or "full": what was compared (full falls back when no plant is found)."""
