@@ -6,8 +6,8 @@ Output (all world coordinates in cm, dataset frame = world frame, z up):
     OUT/prompts.json           2 positive + 2 negative clicks per visible target on
                                frame 0 and on the rear frame F // 2 (CONTRACTS §2)
     OUT/gt/masks/<stem>.png    uint16 instance id per pixel (0 = pot, soil, booth)
-    OUT/gt/instances.json      {"units", "species", "seed", "instances": [{"id", "class",
-                               "tiller", "traits"}]}
+    OUT/gt/instances.json      {"units", "species", "seed", "height_cm", "trait_definitions",
+                               "instances": [{"id", "class", "tiller", "traits"}]}
     OUT/gt/surface.ply         area-uniform labelled surface samples of the plant, pot and
                                soil (not the booth): x y z float32, red green blue uint8,
                                instance int32 (binary little-endian)
@@ -41,6 +41,15 @@ from ipens_plugin.synth.scene import Camera, Renderer, make_camera, orbit_camera
 SURFACE_POINTS = 200_000
 MIN_POINTS = {"grain": 60, "panicle": 300, "leaf": 300, "stem": 300}
 MIN_VISIBLE_PX = {"grain": 4, "panicle": 15, "leaf": 15, "stem": 15}
+
+
+TRAIT_DEFINITIONS = {
+    "leaf": "length: midrib arc length; width: maximal width across the blade; area: one-sided blade area",
+    "grain": "volume: ellipsoid volume (the closed mesh encloses the same volume)",
+    "panicle": "volume: enclosed volume of the closed spike mesh",
+    "stem": "length: arc length of the instance's main axis (rice main tiller: culm + panicle rachis; "
+            "culm_length: culm alone)",
+}
 
 
 class SynthError(ValueError):
@@ -133,7 +142,7 @@ def _write_scene(root: Path, species: str, seed: int, frames: int, width: int, h
     }
     (root / "transforms.json").write_text(json.dumps(transforms, indent=2) + "\n")
     instances = {"units": "cm", "species": species, "seed": int(seed), "height_cm": round(plant.height_cm, 4),
-                 "instances": plant.instances()}
+                 "trait_definitions": TRAIT_DEFINITIONS, "instances": plant.instances()}
     (root / "gt" / "instances.json").write_text(json.dumps(instances, indent=2) + "\n")
     write_surface_ply(root / "gt" / "surface.ply", *surface_samples(plant, renderer, surface_rng))
     labels = {o.instance_id: o.label for o in plant.organs}
