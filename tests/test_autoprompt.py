@@ -252,3 +252,19 @@ def test_cli_needs_names_without_metadata(tmp_path, capsys):
     assert autoprompt_main(argv + ["--names", "stem,grain"]) == 0
     assert [t["label"] for t in json.loads(out.read_text())["targets"]] == ["stem", "grain", "grain"]
     assert autoprompt_main([str(data), "--model", str(bare), "--frames", "5", "--output", str(tmp_path / "q.json")]) == 2
+
+
+def test_pnp_grid_on_a_thin_diagonal_leaf():
+    """A 100x100 box holding a thin diagonal leaf: the polygon test keeps the grid on the leaf."""
+    v, u = np.mgrid[0:100, 0:100]
+    leaf = np.abs(u - v) < 6
+    pts = pnp_points(leaf, (0.0, 0.0, 100.0, 100.0))
+    points = pts.points_px.astype(int)
+    assert points[0].tolist() == [50, 50]
+    # Spacing max(3, 100 / 4) = 25: of the 8 grid offsets only (-25, -25) and (25, 25) are on the leaf.
+    positives = sorted(map(tuple, points[pts.labels == 1][1:].tolist()))
+    assert positives == [(25, 25), (75, 75)]
+    # The upward ray leaves the leaf at y = 45 (5 px up), the margin is 0.05 * hypot(100, 100).
+    negatives = points[pts.labels == 0]
+    assert len(negatives) == 5 and negatives[0].tolist() == [50, int(round(50 - 5 - 0.05 * np.hypot(100, 100)))]
+    assert not leaf[negatives[:, 1], negatives[:, 0]].any()
