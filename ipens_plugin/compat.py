@@ -36,6 +36,9 @@ def allow_nerfstudio_checkpoints() -> None:
 class UnavailableLPIPS(nn.Module):
     """Stands in for torchmetrics' LPIPS, whose AlexNet weights would be downloaded at start-up."""
 
+    def __init__(self, **_: object) -> None:
+        super().__init__()
+
     def forward(self, *_: torch.Tensor) -> torch.Tensor:
         return torch.tensor(float("nan"))
 
@@ -43,11 +46,11 @@ class UnavailableLPIPS(nn.Module):
 @contextlib.contextmanager
 def no_lpips_download() -> Iterator[None]:
     """Build nerfacto without fetching AlexNet weights: LPIPS becomes unavailable (NaN, dropped from metrics)."""
-    import nerfstudio.models.nerfacto as nerfacto_module
+    import torchmetrics.image.lpip as lpip_module
 
-    original = nerfacto_module.LearnedPerceptualImagePatchSimilarity
-    nerfacto_module.LearnedPerceptualImagePatchSimilarity = UnavailableLPIPS  # type: ignore[misc]
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = UnavailableLPIPS  # type: ignore[misc]
     try:
         yield
     finally:
-        nerfacto_module.LearnedPerceptualImagePatchSimilarity = original  # type: ignore[misc]
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original  # type: ignore[misc]

@@ -11,7 +11,7 @@ configures it for a CPU. The model adds:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Tuple, Type
+from typing import Dict, Literal, Optional, Tuple, Type
 
 import torch
 from nerfstudio.cameras.rays import RayBundle, RaySamples
@@ -19,6 +19,7 @@ from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
 from ipens_plugin.compat import no_lpips_download
+from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
 from ipens_plugin.lifting import assign_instances, render_masks
 from ipens_plugin.mask_grid import MaskGrid
 from ipens_plugin.palette import instance_colors
@@ -29,6 +30,14 @@ class IPENSModelConfig(NerfactoModelConfig):
     """nerfacto plus the mask grid."""
 
     _target: Type = field(default_factory=lambda: IPENSModel)
+    field_backend: Literal["nerfacto", "planes"] = "nerfacto"
+    """nerfacto: nerfstudio's hash-grid field (the paper's); planes: the CPU-practical plane field."""
+    plane_resolutions: Tuple[int, ...] = (64, 128, 256)
+    """Feature-plane resolutions of the plane field (only with field_backend=planes)."""
+    plane_channels: int = 8
+    """Feature channels per plane resolution of the plane field."""
+    proposal_plane_resolutions: Tuple[int, ...] = (32, 64)
+    """Feature-plane resolutions of each proposal network (only with field_backend=planes)."""
     mask_grid_resolution: int = 128
     """Voxels per side of the N-channel mask grid."""
     mask_score_threshold: float = 0.0
@@ -43,9 +52,27 @@ class IPENSModel(NerfactoModel):
     def populate_modules(self) -> None:
         with no_lpips_download():
             super().populate_modules()
+        if self.config.field_backend == "planes":
+            self._use_plane_fields()
         self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.scene_box.aabb)
         self._captured: Optional[Tuple[Tensor, RaySamples]] = None
         self.renderer_expected_depth.register_forward_hook(self._capture_final_samples, with_kwargs=True)
+
+    def _use_plane_fields(self) -> None:
+        """Swap nerfacto's hash-grid field and proposal networks for plane fields; the rest stays nerfacto."""
+        cfg = self.config
+        self.field = PlaneField(
+            resolutions=cfg.plane_resolutions,
+            channels=cfg.plane_channels,
+            hidden_dim=cfg.hidden_dim,
+            hidden_dim_color=cfg.hidden_dim_color,
+            average_init_density=cfg.average_init_density,
+        )
+        self.proposal_networks = torch.nn.ModuleList(
+            PlaneDensityField(resolutions=cfg.proposal_plane_resolutions, average_init_density=cfg.average_init_density)
+            for _ in range(cfg.num_proposal_iterations)
+        )
+        self.density_fns = [network.density_fn for network in self.proposal_networks]
 
     def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
         """Keep the weights nerfacto renders with, so masks reuse them instead of a second pass."""

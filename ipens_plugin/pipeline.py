@@ -54,7 +54,7 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     datamanager: IPENSDataManagerConfig = field(default_factory=IPENSDataManagerConfig)
     model: IPENSModelConfig = field(default_factory=IPENSModelConfig)
     prompts: Optional[Path] = None
-    """Prompts file (CONTRACTS §2). Without it only the radiance field is trained."""
+    """Prompts file (CONTRACTS §2), read when training. Without it only the radiance field is trained."""
     segmenter: Literal["weightfree", "sam2", "masks"] = "weightfree"
     """2D segmenter: weight-free (no checkpoint needed), SAM2 (needs a checkpoint), or precomputed masks."""
     masks_dir: Optional[Path] = None
@@ -94,7 +94,7 @@ class IPENSPipeline(VanillaPipeline):
     ) -> None:
         self.prompts: Optional[PromptSet] = None
         data_dir = Path(config.datamanager.data or config.datamanager.dataparser.data)
-        if config.prompts is not None:
+        if config.prompts is not None and test_mode == "val":
             frames = load_dataset_frames(data_dir)
             self.prompts = load_prompts(config.prompts, frames.file_paths, frames.sizes_wh)
             CONSOLE.print(

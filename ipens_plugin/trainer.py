@@ -14,7 +14,12 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocati
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.pipeline import IPENSPipeline
+
+# Every IPENS config.yml names this module, so ns-train --load-dir, ns-viewer and ns-export
+# all import it before they call torch.load on an IPENS checkpoint.
+allow_nerfstudio_checkpoints()
 
 
 @dataclass

@@ -17,13 +17,11 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 
-from ipens_plugin.compat import allow_nerfstudio_checkpoints, default_device_type
+from ipens_plugin.compat import default_device_type
 from ipens_plugin.datamanager import IPENSDataManagerConfig
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.pipeline import IPENSPipelineConfig
 from ipens_plugin.trainer import IPENSTrainerConfig
-
-allow_nerfstudio_checkpoints()
 
 LOCAL_VIEWER_HOST = "127.0.0.1"
 
@@ -85,6 +83,7 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
         pipeline=IPENSPipelineConfig(
             datamanager=IPENSDataManagerConfig(train_num_rays_per_batch=2048, eval_num_rays_per_batch=2048),
             model=IPENSModelConfig(
+                field_backend="planes",
                 implementation="torch",
                 num_levels=8,
                 base_res=16,

@@ -1,0 +1,94 @@
+"""The `ipens-instances` and `ipens-traits` subcommands of ns-export / ipens-export.
+
+Both load a trained IPENS run (its config.yml and checkpoint, mask grid included) through
+nerfstudio's `eval_setup`, then write the files of CONTRACTS §4 and §5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Tuple
+
+from nerfstudio.utils.eval_utils import eval_setup
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from ipens_plugin.instance_export import InstancePoints, collect_instance_points
+from ipens_plugin.pipeline import IPENSPipeline
+from ipens_plugin.plyio import write_instances
+from ipens_plugin.traits.cli import TraitsArgs
+from ipens_plugin.traits.cli import run as run_traits
+from ipens_plugin.traits.preprocess import units_per_cm
+
+
+@dataclass
+class IPENSExporter:
+    """Shared options: which run, where to write, how densely to sample the views."""
+
+    load_config: Path
+    """config.yml of a trained IPENS run."""
+    output_dir: Path
+    """Folder to write into (refused if it already holds files, unless --overwrite)."""
+    stride: int = 2
+    """Render every stride-th pixel of each frame (1 = every pixel)."""
+    min_opacity: float = 0.9
+    """Only pixels whose rendered opacity reaches this become points."""
+    score_threshold: float = 0.0
+    """A point belongs to the best-scoring target only if that score exceeds this."""
+    overwrite: bool = False
+    """Replace an existing non-empty output folder."""
+
+    def load(self) -> Tuple[IPENSPipeline, InstancePoints]:
+        _, pipeline, _, _ = eval_setup(self.load_config, test_mode="test")
+        if not isinstance(pipeline, IPENSPipeline):
+            raise SystemExit(f"ns-export: {self.load_config} is not an IPENS run (ns-train ipens / ipens-lite)")
+        units = pipeline.views.frames.units
+        per_cm, _ = units_per_cm(units)
+        instances = collect_instance_points(
+            pipeline.views,
+            pipeline.model.mask_grid,
+            range(len(pipeline.views)),
+            stride=self.stride,
+            min_opacity=self.min_opacity,
+            score_threshold=self.score_threshold,
+            dedupe_voxel=0.05 * per_cm,
+        )
+        return pipeline, instances
+
+    def write_instances(self, pipeline: IPENSPipeline, instances: InstancePoints, out_dir: Path) -> Path:
+        grid = pipeline.model.mask_grid
+        targets = [{"id": i, "label": label} for i, label in zip(grid.target_ids, grid.labels)]
+        return write_instances(
+            out_dir,
+            instances.points,
+            instances.colours,
+            instances.instance,
+            instances.score,
+            targets,
+            pipeline.views.frames.units,
+            overwrite=self.overwrite,
+        )
+
+
+@dataclass
+class ExportInstances(IPENSExporter):
+    """Per-instance coloured point clouds: instances.ply, instances/<id>_<label>.ply, instances.json."""
+
+    def main(self) -> None:
+        pipeline, instances = self.load()
+        out = self.write_instances(pipeline, instances, self.output_dir)
+        counted = int((instances.instance > 0).sum())
+        CONSOLE.print(f"[bold]IPENS[/bold]: {len(instances.points)} points ({counted} in targets) -> {out}")
+
+
+@dataclass
+class ExportTraits(IPENSExporter):
+    """Trait table traits.csv (CONTRACTS §5), with the instance clouds it was computed from beside it."""
+
+    voxel_cm: Optional[float] = None
+    """Voxel edge of trait pre-processing in cm (default: per organ, see docs/traits.md)."""
+
+    def main(self) -> None:
+        pipeline, instances = self.load()
+        out = self.write_instances(pipeline, instances, self.output_dir)
+        run_traits(TraitsArgs(instances=out / "instances.ply", output=out / "traits.csv", voxel_cm=self.voxel_cm))
