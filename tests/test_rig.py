@@ -22,6 +22,7 @@ from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
 from ipens_plugin.rig.cli import main
 from ipens_plugin.rig.errors import RigError
 from ipens_plugin.rig.frames import RawFrame, select_keyframes, sharpness
+from ipens_plugin.rig.marker import detect_markers, marker_scale
 from ipens_plugin.rig.geometry import (
     Similarity,
     c2w_gl_to_w2c_cv,
@@ -38,6 +39,7 @@ from ipens_plugin.rig.sfm import orbit_pairs
 W, H, F = 320, 240, 260.0
 N_VIEWS = 24
 RADIUS, HEIGHT = 30.0, 15.0
+MARKER_CM = 10.0
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -156,7 +158,7 @@ def test_keyframes_pick_the_sharpest_frame_of_each_window_and_drop_blurred_windo
 
 def render_orbit(n: int = N_VIEWS):
     poses = orbit_c2w_gl(n, RADIUS, HEIGHT)
-    views = [render(BoxScene(), p, F, F, W / 2, H / 2, W, H) for p in poses]
+    views = [render(BoxScene(marker_side=MARKER_CM), p, F, F, W / 2, H / 2, W, H) for p in poses]
     return poses, [v[0] for v in views], [v[1] for v in views]
 
 
@@ -206,10 +208,15 @@ def test_synth_video_poses_and_scale(synth_video_run):
     assert cmp.scale == pytest.approx(1.0, abs=0.02)
     assert data.intrinsics[0, 0] == pytest.approx(truth.intrinsics[0, 0], rel=0.02)
     for k in range(len(data)):
-        assert cv2.absdiff(cv2.imread(str(data.image_path(k))), images[k]).mean() < 4  # sharp, not blurred
-    # Orbit frame: +z is the orbit normal (the orbit is flat in z), the cameras look down at the origin.
-    assert np.all(data.c2w[:, 2, 3] > 0)
-    assert np.ptp(data.c2w[:, 2, 3]) < 0.02 * cmp.radius
+        kept = cv2.imread(str(data.image_path(k))).astype(np.float32)
+        blurred = cv2.GaussianBlur(images[k], (0, 0), 4.0)
+        assert np.abs(kept - images[k]).mean() < 0.5 * np.abs(kept - blurred).mean()  # the sharp one of the pair
+    # Orbit frame: the output equals the true cameras put in the orbit frame, with no alignment at all.
+    to_orbit, _ = orbit_frame(truth.c2w)
+    expected = to_orbit.apply_c2w(truth.c2w)
+    assert np.median(np.linalg.norm(data.c2w[:, :3, 3] - expected[:, :3, 3], axis=1)) < 0.02 * cmp.radius
+    assert np.median(rotation_angle_deg(data.c2w[:, :3, :3], expected[:, :3, :3])) < 1.0
+    assert np.all(data.c2w[:, 2, 3] > 0), "the cameras look down on the plant from above the origin"
 
 
 def test_nerfstudio_reads_the_dataset(synth_video_run):
@@ -242,12 +249,24 @@ def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
     np.testing.assert_allclose(data.c2w[:, :3, 3], poses[:, :3, 3], atol=0.02 * RADIUS)
 
 
-def test_image_folder_without_scale_source_is_in_units(box_orbit, tmp_path: Path):
-    _, frames, _ = box_orbit
+def test_marker_scale_from_true_poses(box_orbit):
+    """Detection + triangulation alone: the marker's side from exact cameras."""
+    poses, frames, _ = box_orbit
+    detections = [detect_markers(f, "DICT_4X4_50", None) for f in frames]
+    assert sum(len(d) for d in detections) >= 6
+    k = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    found = marker_scale(detections, c2w_gl_to_w2c_cv(poses)[:, :3], k, np.zeros(4), MARKER_CM)
+    assert found.scale == pytest.approx(1.0, abs=0.01)
+
+
+def test_image_folder_without_scale_then_with_a_marker(box_orbit, tmp_path: Path):
+    """12 images around the marker: no scale source gives "unit"; --marker-size gives centimetres."""
+    poses, frames, _ = box_orbit
+    order = list(range(18, 24)) + list(range(0, 6))
     folder = tmp_path / "imgs"
     folder.mkdir()
-    for k, img in enumerate(frames[:12]):
-        cv2.imwrite(str(folder / f"{k:03d}.jpg"), img)
+    for k, i in enumerate(order):
+        cv2.imwrite(str(folder / f"{k:03d}.jpg"), frames[i], [cv2.IMWRITE_JPEG_QUALITY, 95])
     out = tmp_path / "ds"
     res = run_cli("process", str(folder), str(out), "--max-num-features", "2048")
     assert res.returncode == 0, res.stderr
@@ -255,6 +274,13 @@ def test_image_folder_without_scale_source_is_in_units(box_orbit, tmp_path: Path
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["units"] == "unit" and meta["ipens_rig"]["scale_source"] == "none"
     assert len(meta["frames"]) == 12
+    out_m = tmp_path / "ds_marker"
+    assert main(["process", str(folder), str(out_m), "--max-num-features", "2048", "--marker-size", str(MARKER_CM)]) == 0
+    data = load_dataset_frames(out_m)
+    assert data.units == "cm" and len(data) == 12
+    cmp = compare_poses(data.c2w, poses[order])
+    assert np.median(cmp.rotation_error_deg) < 1.0
+    assert cmp.scale == pytest.approx(1.0, abs=0.02)
 
 
 # --- bad input -------------------------------------------------------------------------------------

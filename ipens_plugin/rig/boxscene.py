@@ -25,6 +25,8 @@ class BoxScene:
     """Central object: the cube [-cube_half, cube_half]^3 (the "plant" at the origin)."""
     seed: int = 0
     texture_px: int = 384
+    marker_side: float = 0.0
+    """If > 0: an ArUco DICT_4X4_50 marker (id 0) of this side, centred on the cube's +x face, upright."""
 
 
 def _texture(rng: np.random.Generator, size: int) -> np.ndarray:
@@ -35,6 +37,18 @@ def _texture(rng: np.random.Generator, size: int) -> np.ndarray:
         tex += weight * cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
     tex -= tex.min()
     return tex / tex.max()
+
+
+def _marker_texture(size: int, fraction: float) -> np.ndarray:
+    """White face texture with a centred marker covering `fraction` of its side, laid out so that it reads
+    unmirrored and upright from outside the +x face (texture rows run along +y, columns along +z)."""
+    side = int(round(size * fraction))
+    marker = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), 0, side)
+    seen = np.full((size, size), 255, np.uint8)  # as seen: rows go down (-z), columns go right (+y)
+    o = (size - side) // 2
+    seen[o : o + side, o : o + side] = marker
+    tex = seen[::-1, :].T  # tex[y, z] = seen[row(-z), col(y)]
+    return np.repeat(tex[..., None], 3, axis=2).astype(np.float32) / 255.0
 
 
 def orbit_c2w_gl(n: int, radius: float, height: float, target: Tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
@@ -61,6 +75,8 @@ def render(
     """Render one view: (bgr uint8 [H, W, 3], depth [H, W] float32 = z along the optical axis, scene units)."""
     rng = np.random.default_rng(scene.seed)
     textures = [_texture(rng, scene.texture_px) for _ in range(6 + 5)]
+    if scene.marker_side > 0:
+        textures[6 + 1] = _marker_texture(scene.texture_px, scene.marker_side / (2 * scene.cube_half))
     c2w_cv = c2w_gl @ CV_TO_GL
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     dirs_cam = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)

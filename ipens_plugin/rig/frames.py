@@ -3,7 +3,9 @@
 Key frames are taken at a target rate: time is cut into windows of 1/fps seconds and the
 sharpest frame of each window is kept (sharpness = variance of the Laplacian). A kept frame
 that is still much blurrier than the key frames around it (motion blur during a jerk of the
-arm, a focus hunt) is dropped as well.
+arm, a focus hunt) is dropped as well; that comparison across windows uses the Laplacian
+variance normalised by the image variance, so that a view with more plain wall or with a
+high-contrast marker in it is not mistaken for a blurred or a sharp one.
 """
 
 from __future__ import annotations
@@ -66,13 +68,25 @@ class FrameSource:
     has_depth: bool = False
 
 
-def sharpness(bgr: np.ndarray) -> float:
-    """Variance of the Laplacian of the grey image (higher = sharper), on a copy at most 640 px wide."""
+def _grey_small(bgr: np.ndarray) -> np.ndarray:
     grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
     if grey.shape[1] > SHARPNESS_MAX_WIDTH_PX:
         f = SHARPNESS_MAX_WIDTH_PX / grey.shape[1]
         grey = cv2.resize(grey, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
-    return float(cv2.Laplacian(grey, cv2.CV_64F).var())
+    return grey.astype(np.float32)
+
+
+def sharpness(bgr: np.ndarray) -> float:
+    """Variance of the Laplacian of the grey image (higher = sharper), on a copy at most 640 px wide."""
+    return float(cv2.Laplacian(_grey_small(bgr), cv2.CV_32F).var())
+
+
+def normalised_sharpness(bgr: np.ndarray) -> float:
+    """Variance of the Laplacian over the variance of the grey image: blur lowers it by 10x or more, while
+    what the view happens to contain (a plain wall, a high-contrast marker) moves it far less than it moves
+    the raw variance; used to compare frames of different windows."""
+    grey = _grey_small(bgr)
+    return float(cv2.Laplacian(grey, cv2.CV_32F).var() / max(float(grey.var()), 1e-6))
 
 
 def open_video(path: Path) -> FrameSource:
@@ -147,6 +161,9 @@ class KeyFrame:
     source_index: int
     window: int
     sharpness: float
+    """Variance of the Laplacian (picks the frame within a window)."""
+    relative_sharpness: float
+    """`normalised_sharpness` (compares key frames of neighbouring windows)."""
     image_path: Path
     depth_path: Optional[Path] = None
 
@@ -170,7 +187,7 @@ def select_keyframes(
 
     Streams: only the best frame of the current window is held in memory. Frames go to
     `work_dir` as PNG (colour) and .npy (depth, metres). A key frame is dropped if its
-    sharpness is below `min_relative_sharpness` times the median sharpness of the
+    normalised sharpness is below `min_relative_sharpness` times the median of the
     `neighbours` key frames on each side.
     """
     if target_fps <= 0:
@@ -191,7 +208,9 @@ def select_keyframes(
         if best.depth_m is not None:
             depth_path = work_dir / f"{name}.npy"
             np.save(depth_path, best.depth_m.astype(np.float32))
-        kept.append(KeyFrame(best.index, int(best_window), best_score, image_path, depth_path))
+        kept.append(
+            KeyFrame(best.index, int(best_window), best_score, normalised_sharpness(best.bgr), image_path, depth_path)
+        )
 
     for frame in frames:
         if progress is not None:
@@ -205,11 +224,11 @@ def select_keyframes(
             best, best_score = frame, score
     flush()
 
-    scores = np.array([k.sharpness for k in kept])
+    scores = np.array([k.relative_sharpness for k in kept])
     result = []
     for i, key in enumerate(kept):
         around = np.r_[scores[max(0, i - neighbours) : i], scores[i + 1 : i + 1 + neighbours]]
-        if len(around) and key.sharpness < min_relative_sharpness * float(np.median(around)):
+        if len(around) and key.relative_sharpness < min_relative_sharpness * float(np.median(around)):
             key.image_path.unlink()
             if key.depth_path is not None:
                 key.depth_path.unlink()

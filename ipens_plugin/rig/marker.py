@@ -28,9 +28,9 @@ def detect_markers(bgr: np.ndarray, dictionary: str, marker_id: Optional[int]) -
     """ArUco markers of `dictionary` (e.g. "DICT_4X4_50") in an image: id -> [4, 2] corner pixels (x right, y down)."""
     if not hasattr(cv2.aruco, dictionary):
         raise RigError(f"unknown ArUco dictionary {dictionary} (e.g. DICT_4X4_50, DICT_5X5_100, DICT_6X6_250)")
-    detector = cv2.aruco.ArucoDetector(
-        cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), cv2.aruco.DetectorParameters()
-    )
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX  # sub-pixel corners: the scale is only as good as they are
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
     grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     corners, ids, _ = detector.detectMarkers(grey)
     found = {}
