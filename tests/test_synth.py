@@ -13,7 +13,7 @@ from ipens_plugin.dataset import load_dataset_frames
 from ipens_plugin.prompts import load_prompts
 from ipens_plugin.synth import generate_scene, organs
 from ipens_plugin.synth.cli import SynthArgs, main
-from ipens_plugin.synth.generate import build_scene, read_surface_ply
+from ipens_plugin.synth.generate import SynthError, build_scene, read_surface_ply
 from ipens_plugin.synth.plant import build_plant
 
 FRAMES, W, H = 12, 128, 96
@@ -186,6 +186,9 @@ def test_cli_refuses_non_empty_output(tmp_path: Path, capsys: pytest.CaptureFixt
     assert (out / "keep.txt").read_text() == "mine"
     assert main(SynthArgs(out=out, species="wheat", seed=1, frames=4, width=32, height=24, overwrite=True)) == 0
     assert not (out / "keep.txt").exists() and (out / "transforms.json").is_file()
+    assert [p.name for p in tmp_path.iterdir()] == ["scene"]
+    with pytest.raises(SynthError, match="species"):
+        generate_scene(tmp_path / "maize", "maize", 0, 4, 32, 24)
     assert [p.name for p in tmp_path.iterdir()] == ["scene"]
 
 

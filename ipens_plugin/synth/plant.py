@@ -24,6 +24,7 @@ POT_HEIGHT_CM = 14.0
 POT_TOP_RADIUS_CM = 9.0
 POT_BOTTOM_RADIUS_CM = 7.0
 SOIL_Z_CM = 12.5
+GRAINS_PER_PANICLE = (30, 60)
 
 ALBEDO = {
     "rice": {"leaf": (0.26, 0.50, 0.15), "stem": (0.50, 0.63, 0.30), "grain": (0.82, 0.67, 0.32)},
@@ -191,7 +192,10 @@ def build_plant(species: str, rng: np.random.Generator) -> Plant:
             leaf = og.make_leaf(rng, species, base=stem.axis[i] + 0.2 * out, azimuth=azimuth, min_z=leaf_floor)
             leaves.append(PlantOrgan(0, leaf, _jitter(rng, ALBEDO[species]["leaf"]), t))
         if species == "rice" and t == 0:
-            parts, grains, rachis_len = _rice_panicle(rng, stem)
+            for _ in range(10):  # collisions may drop grains: keep the count in the promised range
+                parts, grains, rachis_len = _rice_panicle(rng, stem)
+                if GRAINS_PER_PANICLE[0] <= len(grains) <= GRAINS_PER_PANICLE[1]:
+                    break
             stem_organ.parts = parts
             stem.traits = {"length": stem.traits["length"] + rachis_len, "culm_length": stem.traits["length"]}
             heads += [PlantOrgan(0, g, _jitter(rng, ALBEDO[species]["grain"], 0.06), t) for g in grains]
