@@ -11,9 +11,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Optional, Tuple, Type
+from typing import Callable, List, Literal, Optional, Tuple, Type
 
 import torch
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch.cuda.amp.grad_scaler import GradScaler
@@ -76,6 +77,8 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     """Crop of the mask grid: x0 y0 z0 x1 y1 z1 in the dataset frame and units; default the scene box."""
     mask_cache_dir: Optional[Path] = None
     """Where per-frame masks are cached; default DATA/.ipens_cache/masks."""
+    rear_frame_check: bool = True
+    """At the start of training, find the rear frames (SSIM, paper Algorithm 2) and say which lack prompts."""
 
 
 class IPENSPipeline(VanillaPipeline):
@@ -102,10 +105,17 @@ class IPENSPipeline(VanillaPipeline):
             )
         if config.segmenter == "masks" and config.masks_dir is None:
             raise ValueError("--pipeline.segmenter masks needs --pipeline.masks-dir DIR (CONTRACTS §3)")
+        if config.segmenter == "sam2" and self.prompts is not None:
+            from ipens_plugin.segmenters.sam2 import find_checkpoint
+
+            find_checkpoint(config.sam2.config, config.sam2.checkpoint)
         ResidualConfig(enabled=config.residual, kernel_size=config.residual_kernel)
         super().__init__(config, device, test_mode, world_size, local_rank, grad_scaler)
         self.data_dir = data_dir
         self._views: Optional[FieldViews] = None
+        from ipens_plugin.viewer_panel import IPENSViewerPanel
+
+        self.viewer_panel = IPENSViewerPanel(self)  # nerfstudio's viewer finds it here (viewer_panel.py)
 
     @property
     def views(self) -> FieldViews:
@@ -115,12 +125,34 @@ class IPENSPipeline(VanillaPipeline):
             self._views = FieldViews(self.model, self.data_dir, outputs.dataparser_transform, outputs.dataparser_scale)
         return self._views
 
+    def get_training_callbacks(self, attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        callbacks = super().get_training_callbacks(attributes)
+        if self.config.rear_frame_check and self.prompts is not None:
+            callbacks.append(
+                TrainingCallback(
+                    where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                    func=self._report_rear_frames,
+                    iters=(0,),
+                )
+            )
+        return callbacks
+
+    def _report_rear_frames(self, step: int) -> None:
+        """Tell the user where occluded targets reappear (rear frames) and which of those lack prompts."""
+        from ipens_plugin.rear_frames import find_rear_frames, rear_frames_without_prompts
+
+        frames = load_dataset_frames(self.data_dir)
+        paths = [frames.image_path(i) for i in range(len(frames))]
+        rear = find_rear_frames(paths, reference=0, sizes_wh=frames.sizes_wh)
+        assert self.prompts is not None
+        CONSOLE.print(f"[bold]IPENS[/bold]: {rear_frames_without_prompts(rear, self.prompts).message(frames.file_paths)}")
+
     def make_segmenter(self) -> Segmenter:
         """The segmenter chosen by `--pipeline.segmenter`."""
         if self.config.segmenter == "masks":
             from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
 
-            return PrecomputedMasksSegmenter(self.config.masks_dir)
+            return PrecomputedMasksSegmenter(self.config.masks_dir, unknown_ids="drop")
         if self.config.segmenter == "sam2":
             from ipens_plugin.segmenters.sam2 import SAM2Segmenter
 

@@ -1,0 +1,130 @@
+"""Mask grid lookups and both liftings on a small analytic scene (no radiance field needed)."""
+
+import numpy as np
+import torch
+
+from ipens_plugin.lifting import RayChunk, VoteAccumulator, assign_instances, lift_sgd, projection_loss, render_masks
+from ipens_plugin.mask_grid import MaskGrid, query_grid, trilinear_corners
+
+AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+
+
+def test_trilinear_corners_match_grid_sample_lookup():
+    torch.manual_seed(0)
+    resolution = 9
+    values = torch.rand(1, resolution, resolution, resolution)
+    points = torch.rand(500, 3) * 1.8 - 0.9
+    indices, weights = trilinear_corners(points, AABB, resolution)
+    assert torch.allclose(weights.sum(dim=-1), torch.ones(500), atol=1e-5)
+    by_scatter = (values.reshape(-1)[indices] * weights).sum(dim=-1)
+    by_grid_sample = query_grid(values, AABB, points)[:, 0]
+    assert torch.allclose(by_scatter, by_grid_sample, atol=1e-5)
+
+
+def test_points_outside_the_box_have_no_weight():
+    _, weights = trilinear_corners(torch.tensor([[1.5, 0.0, 0.0], [0.0, -2.0, 0.0]]), AABB, 8)
+    assert torch.all(weights == 0)
+
+
+def _scene_chunks(n_views: int = 12, rays_per_view: int = 600, seed: int = 0):
+    """Rays from cameras on a circle hitting the first of two boxes (targets 1 and 2) or a floor (label 0)."""
+    rng = np.random.default_rng(seed)
+    boxes = [(np.array([-0.6, -0.2, -0.2]), np.array([-0.1, 0.3, 0.3])), (np.array([0.1, -0.3, -0.3]), np.array([0.5, 0.1, 0.1]))]
+    chunks = []
+    t = np.linspace(0.05, 4.0, 96)
+    for view in range(n_views):
+        angle = 2 * np.pi * view / n_views
+        origin = np.array([2.5 * np.cos(angle), 2.5 * np.sin(angle), 0.4])
+        targets = rng.uniform(-0.7, 0.7, size=(rays_per_view, 3))
+        directions = targets - origin
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        positions = origin + directions[:, None, :] * t[None, :, None]
+        labels = np.zeros(rays_per_view, dtype=np.int64)
+        weights = np.zeros((rays_per_view, len(t)))
+        hit_t = np.full(rays_per_view, np.inf)
+        for k, (lo, hi) in enumerate(boxes, start=1):
+            inside = ((positions >= lo) & (positions <= hi)).all(axis=-1)
+            first = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+            closer = (first >= 0) & (t[first] < hit_t)
+            hit_t[closer] = t[first[closer]]
+            labels[closer] = k
+        floor = np.where(~np.isfinite(hit_t))[0]
+        hit_t[floor] = t[-1]
+        idx = np.abs(t[None, :] - hit_t[:, None]).argmin(axis=1)
+        weights[np.arange(rays_per_view), idx] = 1.0
+        chunks.append(
+            RayChunk(
+                positions=torch.from_numpy(positions).float(),
+                weights=torch.from_numpy(weights).float(),
+                labels=torch.from_numpy(labels),
+            )
+        )
+    return chunks
+
+
+def test_linear_and_sgd_lifting_give_the_same_segmentation():
+    chunks = _scene_chunks()
+    resolution, lam = 24, 1.0
+    accumulator = VoteAccumulator(2, resolution, AABB)
+    for chunk in chunks:
+        accumulator.add(chunk)
+    linear = accumulator.scores(lam)
+    sgd = lift_sgd(chunks, 2, resolution, AABB, lam, lr=0.1)
+    seen = accumulator.support.view(resolution, resolution, resolution) > 1e-6
+    linear_instance, _ = assign_instances(linear.permute(1, 2, 3, 0)[seen])
+    sgd_instance, _ = assign_instances(sgd.permute(1, 2, 3, 0)[seen])
+    assert (linear_instance > 0).sum() > 20
+    assert torch.equal(linear_instance, sgd_instance)
+
+
+def test_lifted_grid_reproduces_the_2d_labels():
+    chunks = _scene_chunks(seed=1)
+    accumulator = VoteAccumulator(2, 32, AABB)
+    for chunk in chunks:
+        accumulator.add(chunk)
+    scores = accumulator.scores(1.0)
+    held_out = _scene_chunks(n_views=5, seed=7)
+    correct = total = 0
+    for chunk in held_out:
+        rendered = render_masks(scores, AABB, chunk.positions, chunk.weights)
+        predicted, _ = assign_instances(rendered)
+        correct += int((predicted == chunk.labels).sum())
+        total += len(chunk.labels)
+    assert correct / total > 0.9
+
+
+def test_votes_of_no_information_rays_are_ignored():
+    chunk = _scene_chunks(n_views=1)[0]
+    silent = RayChunk(chunk.positions, chunk.weights, torch.full_like(chunk.labels, -1))
+    accumulator = VoteAccumulator(2, 16, AABB)
+    accumulator.add(silent)
+    assert accumulator.support.sum() == 0 and accumulator.votes.sum() == 0
+
+
+def test_projection_loss_is_the_papers_formula():
+    rendered = torch.tensor([[0.8, 0.1], [0.2, 0.6], [0.3, 0.3]])
+    labels = torch.tensor([1, 2, 0])
+    lam = 0.5
+    expected = -(0.8 + 0.6) + lam * (0.1 + 0.2 + 0.3 + 0.3)
+    assert torch.isclose(projection_loss(rendered, labels, lam), torch.tensor(expected))
+
+
+def test_many_targets_cost_no_more_memory_per_ray():
+    chunk = _scene_chunks(n_views=1)[0]
+    labels = torch.randint(0, 65, chunk.labels.shape)
+    accumulator = VoteAccumulator(64, 32, AABB)
+    accumulator.add(RayChunk(chunk.positions, chunk.weights, labels))
+    assert accumulator.votes.numel() == 64 * 32**3
+    _, corner_weights = trilinear_corners(chunk.positions.reshape(-1, 3), AABB, 32)
+    inside_weight = (corner_weights.sum(dim=-1).view(chunk.weights.shape) * chunk.weights)[labels > 0].sum()
+    assert inside_weight > 0
+    assert torch.isclose(accumulator.votes.sum(), inside_weight, rtol=1e-4)
+
+
+def test_mask_grid_state_round_trip_resizes():
+    grid = MaskGrid(8, AABB)
+    grid.set_scores(torch.rand(3, 8, 8, 8), AABB, [4, 7, 9], ["leaf", "stem", "grain"])
+    fresh = MaskGrid(16, AABB)
+    fresh.load_state_dict(grid.state_dict())
+    assert fresh.target_ids == [4, 7, 9] and fresh.labels == ["leaf", "stem", "grain"]
+    assert torch.equal(fresh.scores, grid.scores) and fresh.resolution == 8

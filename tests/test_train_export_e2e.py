@@ -1,0 +1,104 @@
+"""End to end through the real commands: ns-train ipens-lite, lifting, --load-dir, ns-export, ipens-traits."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+
+from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.plyio import read_labelled_cloud
+from ipens_plugin.synth import generate_scene
+
+BIN = Path(sys.executable).parent
+pytestmark = pytest.mark.slow
+
+
+def _run(args, cwd):
+    result = subprocess.run([str(BIN / args[0]), *args[1:]], cwd=cwd, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def _latest_run(output_dir: Path) -> Path:
+    return sorted(output_dir.glob("*/ipens-lite/*/config.yml"))[-1]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    scene = generate_scene(root / "scene", "wheat", seed=3, frames=12, width=128, height=96)
+    common = [
+        "--vis", "tensorboard",
+        "--pipeline.prompts", str(scene / "prompts.json"),
+        "--pipeline.segmenter", "masks",
+        "--pipeline.masks-dir", str(scene / "gt" / "masks"),
+        "--pipeline.model.mask-grid-resolution", "32",
+        "--pipeline.rear-frame-check", "False",
+        "--output-dir", str(root / "runs"),
+    ]
+    train = _run(["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "80", *common], root)
+    first_config = _latest_run(root / "runs")
+    return root, scene, common, train, first_config
+
+
+def _checkpoint(config: Path):
+    allow_nerfstudio_checkpoints()
+    ckpt = sorted((config.parent / "nerfstudio_models").glob("*.ckpt"))[-1]
+    return torch.load(ckpt, map_location="cpu")
+
+
+def test_training_lifts_and_saves_the_grid(trained):
+    _, scene, _, train, config = trained
+    assert "lifted" in train.stdout
+    state = _checkpoint(config)["pipeline"]
+    scores = state["_model.mask_grid.scores"]
+    prompts = json.loads((scene / "prompts.json").read_text())
+    extra = state["_model.mask_grid._extra_state"]
+    assert extra["target_ids"] == [t["id"] for t in prompts["targets"]]
+    assert scores.shape == (len(prompts["targets"]), 32, 32, 32)
+    assert float(scores.float().max()) > 0
+
+
+def test_load_dir_only_lifts(trained):
+    root, scene, common, _, config = trained
+    again = _run(
+        ["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "80",
+         "--load-dir", str(config.parent / "nerfstudio_models"), "--pipeline.lifting", "sgd", *common],
+        root,
+    )
+    assert "lifting only" in again.stdout and "(sgd)" in again.stdout
+    assert "Step (% Done)" not in again.stdout
+
+
+def test_ns_export_instances_and_traits(trained):
+    root, scene, _, _, config = trained
+    out = root / "export"
+    _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
+    meta = json.loads((out / "instances.json").read_text())
+    assert meta["units"] == "cm"
+    cloud = read_labelled_cloud(out / "instances.ply")
+    assert len(cloud.points) > 500 and (cloud.instance > 0).sum() > 100
+    assert set(np.unique(cloud.instance)) <= {0, *[t["id"] for t in meta["targets"]]}
+    read_back = o3d.io.read_point_cloud(str(out / "instances.ply"))
+    assert len(read_back.points) == len(cloud.points)
+    per_target = sorted((out / "instances").glob("*.ply"))
+    assert len(per_target) == len(meta["targets"])
+    # the plant stands on the pot at the origin of the dataset frame, centimetres up from the floor
+    inside = cloud.points[cloud.instance > 0]
+    assert np.median(np.abs(inside[:, :2])) < 30 and 0 < np.median(inside[:, 2]) < 80
+
+    with pytest.raises(AssertionError):
+        _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
+
+    traits_out = root / "traits"
+    _run(["ipens-export", "ipens-traits", "--load-config", str(config), "--output-dir", str(traits_out)], root)
+    with open(traits_out / "traits.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0])[:8] == ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
+    assert {int(r["id"]) for r in rows} <= {t["id"] for t in meta["targets"]}
