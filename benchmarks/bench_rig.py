@@ -89,7 +89,8 @@ def synth_case(name: str, work: Path, frames: int, width: int, height: int, thre
     print(f"{name}: generated {frames} views {width}x{height} in {gen_s:.1f} s, true orbit radius {radius:.3f} {truth.units}")
     opts = ProcessOptions(fps=6.0, orbit_radius=radius, units="cm", threads=threads)
     t = time.perf_counter()
-    process(video, work / f"{name}-out", opts)
+    done = process(video, work / f"{name}-out", opts)
+    print(f"{name}: stage seconds " + ", ".join(f"{k} {v:.1f}" for k, v in done.seconds.items()))
     return report(name, work / f"{name}-out", truth.c2w, len(truth), time.perf_counter() - t, "orbit-radius")
 
 

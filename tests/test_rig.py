@@ -21,7 +21,7 @@ from ipens_plugin.dataset import load_dataset_frames
 from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
 from ipens_plugin.rig.cli import main
 from ipens_plugin.rig.errors import RigError
-from ipens_plugin.rig.frames import RawFrame, select_keyframes, sharpness
+from ipens_plugin.rig.frames import RawFrame, select_keyframes, sharpness, window_of
 from ipens_plugin.rig.marker import detect_markers, marker_scale
 from ipens_plugin.rig.geometry import (
     Similarity,
@@ -148,9 +148,16 @@ def test_keyframes_pick_the_sharpest_frame_of_each_window_and_drop_blurred_windo
             if is_sharp:
                 expected.append(k)
     assert sharpness(sharp[0]) > 3 * sharpness(cv2.GaussianBlur(sharp[0], (0, 0), 3.0))
-    keys = select_keyframes(iter(frames), 4.0, tmp_path / "keys")
+    keys = select_keyframes(iter(frames), 4.0, tmp_path / "keys", source_fps=12.0)
     assert [k.source_index for k in keys] == expected
     assert sorted(p.name for p in (tmp_path / "keys").iterdir()) == sorted(k.image_path.name for k in keys)
+
+
+def test_keyframe_windows_survive_millisecond_timestamps():
+    """A 6 fps recording sampled at 6 fps keeps every frame, though its times are rounded to milliseconds."""
+    frames = [RawFrame(index=k, time_s=round(k / 6.0, 3), bgr=np.zeros((2, 2, 3), np.uint8)) for k in range(60)]
+    assert [window_of(f, 6.0, 6.0) for f in frames] == list(range(60))
+    assert [window_of(f, 2.0, 6.0) for f in frames] == [k // 3 for k in range(60)]
 
 
 # --- end to end ------------------------------------------------------------------------------------
@@ -260,7 +267,7 @@ def test_marker_scale_from_true_poses(box_orbit):
 
 
 def test_image_folder_without_scale_then_with_a_marker(box_orbit, tmp_path: Path):
-    """12 images around the marker: no scale source gives "unit"; --marker-size gives centimetres."""
+    """12 images around the marker: no scale source gives "unit"; --marker-size (with --overwrite) gives cm."""
     poses, frames, _ = box_orbit
     order = list(range(18, 24)) + list(range(0, 6))
     folder = tmp_path / "imgs"
@@ -274,9 +281,11 @@ def test_image_folder_without_scale_then_with_a_marker(box_orbit, tmp_path: Path
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["units"] == "unit" and meta["ipens_rig"]["scale_source"] == "none"
     assert len(meta["frames"]) == 12
-    out_m = tmp_path / "ds_marker"
-    assert main(["process", str(folder), str(out_m), "--max-num-features", "2048", "--marker-size", str(MARKER_CM)]) == 0
-    data = load_dataset_frames(out_m)
+    args = ["process", str(folder), str(out), "--max-num-features", "2048", "--marker-size", str(MARKER_CM)]
+    assert main(args) == 2  # OUT is not empty now
+    assert main(args + ["--overwrite"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "imgs"]  # no temporary or old folder left
+    data = load_dataset_frames(out)
     assert data.units == "cm" and len(data) == 12
     cmp = compare_poses(data.c2w, poses[order])
     assert np.median(cmp.rotation_error_deg) < 1.0

@@ -168,11 +168,17 @@ class KeyFrame:
     depth_path: Optional[Path] = None
 
 
-def window_of(frame: RawFrame, target_fps: float) -> int:
-    """Sampling window of a frame: floor(t * fps) with a small tolerance; each image its own window without a time."""
+def window_of(frame: RawFrame, target_fps: float, source_fps: Optional[float]) -> int:
+    """Sampling window of a frame; each image is its own window without a time.
+
+    A frame counts at the middle of its own frame interval, t + 0.5 / source_fps, so timestamp
+    jitter (RealSense stores milliseconds) never moves it across a window boundary, and a
+    source at the key-frame rate gives every frame its own window.
+    """
     if frame.time_s is None:
         return frame.index
-    return int(np.floor(frame.time_s * target_fps + 1e-6))
+    half = 0.5 / source_fps if source_fps else 0.0
+    return int(np.floor((frame.time_s + half) * target_fps))
 
 
 def select_keyframes(
@@ -180,6 +186,7 @@ def select_keyframes(
     target_fps: float,
     work_dir: Path,
     min_relative_sharpness: float = 0.35,
+    source_fps: Optional[float] = None,
     neighbours: int = 2,
     progress: Optional[Callable[[], None]] = None,
 ) -> List[KeyFrame]:
@@ -215,7 +222,7 @@ def select_keyframes(
     for frame in frames:
         if progress is not None:
             progress()
-        win = window_of(frame, target_fps)
+        win = window_of(frame, target_fps, source_fps)
         if win != best_window:
             flush()
             best, best_score, best_window = None, -1.0, win

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Literal, Optional
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -171,14 +172,29 @@ def _swap_into_place(built: Path, out: Path) -> None:
         os.replace(built, out)
 
 
+def run_sfm_or_fail(*args, **kwargs) -> SfmResult:
+    """`run_sfm`, with pycolmap's own failures (unreadable image, degenerate camera) as one-line RigErrors."""
+    try:
+        return run_sfm(*args, **kwargs)
+    except RuntimeError as exc:
+        if isinstance(exc, RigError):
+            raise
+        raise RigError(f"structure from motion failed: {str(exc).strip().splitlines()[-1]}") from exc
+
+
 def _process_into(input_path: Path, tmp: Path, out: Path, opts: ProcessOptions) -> ProcessReport:
     seconds: Dict[str, float] = {}
     notes: List[str] = []
     t = time.perf_counter()
     source = open_source(input_path, opts.source_fps)
-    bar = tqdm(total=source.n_frames, desc="key frames", unit="frame", disable=not opts.verbose, leave=False)
+    bar = tqdm(total=source.n_frames, desc="key frames", unit="frame", disable=None, leave=False)
     keys = select_keyframes(
-        source.frames(), opts.fps, tmp / "keys", opts.min_relative_sharpness, progress=lambda: bar.update(1)
+        source.frames(),
+        opts.fps,
+        tmp / "keys",
+        opts.min_relative_sharpness,
+        source_fps=source.fps,
+        progress=lambda: bar.update(1),
     )
     bar.close()
     seconds["keyframes"] = time.perf_counter() - t
@@ -196,12 +212,10 @@ def _process_into(input_path: Path, tmp: Path, out: Path, opts: ProcessOptions) 
     for name, key in zip(names, keys):
         os.replace(key.image_path, images / name)
         depth_files[name] = key.depth_path
-    import cv2
-
     h, w = cv2.imread(str(images / names[0])).shape[:2]
 
     t = time.perf_counter()
-    sfm = run_sfm(
+    sfm = run_sfm_or_fail(
         images,
         names,
         tmp / "colmap",
@@ -213,7 +227,7 @@ def _process_into(input_path: Path, tmp: Path, out: Path, opts: ProcessOptions) 
         overlap=opts.overlap,
         quiet=not opts.verbose,
     )
-    seconds["sfm"] = time.perf_counter() - t
+    seconds.update({f"sfm_{k}": v for k, v in sfm.seconds.items()})
     n_reg = len(sfm.names)
     if n_reg < opts.min_registered_fraction * len(names):
         raise RigError(
@@ -271,6 +285,7 @@ def _process_into(input_path: Path, tmp: Path, out: Path, opts: ProcessOptions) 
         "oriented": bool(opts.orient and to_orbit is not None),
         "mean_reprojection_error_px": sfm.mean_reproj_error_px,
         "n_points3d": sfm.n_points3d,
+        "seconds": {k: round(v, 2) for k, v in seconds.items()},
     }
     (dataset / "transforms.json").write_text(json.dumps(meta, indent=2))
     return ProcessReport(

@@ -9,11 +9,13 @@ All images share one camera (one RealSense colour sensor at one setting).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from tqdm import tqdm
 
 from ipens_plugin.rig.errors import RigError
 
@@ -47,6 +49,8 @@ class SfmResult:
     n_input: int
     n_points3d: int
     mean_reproj_error_px: float
+    seconds: Dict[str, float]
+    """Wall time of extraction, matching and mapping."""
 
 
 def orbit_pairs(n: int, overlap: int, wrap: bool = True) -> List[Tuple[int, int]]:
@@ -88,6 +92,8 @@ def run_sfm(
     if quiet:
         pycolmap.logging.minloglevel = 2
     work_dir.mkdir(parents=True, exist_ok=True)
+    seconds: Dict[str, float] = {}
+    t = time.perf_counter()
     database = work_dir / "database.db"
     if database.exists():
         database.unlink()
@@ -111,6 +117,8 @@ def run_sfm(
         device=pycolmap.Device.cpu,
     )
 
+    seconds["extract"] = time.perf_counter() - t
+    t = time.perf_counter()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = num_threads
     matching.use_gpu = False
@@ -123,6 +131,8 @@ def run_sfm(
         pairing.match_list_path = pairs_file
         pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
 
+    seconds["match"] = time.perf_counter() - t
+    t = time.perf_counter()
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = num_threads
     options.multiple_models = False
@@ -135,14 +145,18 @@ def run_sfm(
     options.random_seed = 0
     models_dir = work_dir / "sparse"
     models_dir.mkdir(exist_ok=True)
-    recs = pycolmap.incremental_mapping(database, image_dir, models_dir, options=options)
+    with tqdm(total=len(names), desc="registering", unit="image", disable=None, leave=False) as bar:
+        recs = pycolmap.incremental_mapping(
+            database, image_dir, models_dir, options=options, next_image_callback=lambda: bar.update(1)
+        )
     if not recs:
         raise RigError(f"structure from motion found no initial image pair among {len(names)} key frames (too little texture or overlap?)")
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    return _result_from_reconstruction(rec, names)
+    seconds["map"] = time.perf_counter() - t
+    return _result_from_reconstruction(rec, names, seconds)
 
 
-def _result_from_reconstruction(rec, names: Sequence[str]) -> SfmResult:
+def _result_from_reconstruction(rec, names: Sequence[str], seconds: Dict[str, float]) -> SfmResult:
     by_name = {img.name: img for img in rec.images.values() if img.has_pose}
     reg = [n for n in names if n in by_name]
     if not reg:
@@ -172,6 +186,7 @@ def _result_from_reconstruction(rec, names: Sequence[str]) -> SfmResult:
         n_input=len(names),
         n_points3d=int(rec.num_points3D()),
         mean_reproj_error_px=float(rec.compute_mean_reprojection_error()),
+        seconds=seconds,
     )
 
 
