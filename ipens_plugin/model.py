@@ -82,6 +82,8 @@ class IPENSModel(NerfactoModel):
     @torch.no_grad()
     def sample_weights(self, ray_bundle: RayBundle) -> Tuple[Tensor, Tensor]:
         """Sample positions [R, S, 3] (training frame) and their rendering weights [R, S]; density only."""
+        if self.collider is not None:  # near/far as in Model.forward; camera rays come without them
+            ray_bundle = self.collider(ray_bundle)
         ray_samples, _, _ = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
         density, _ = self.field.get_density(ray_samples)
         weights = ray_samples.get_weights(density)
