@@ -18,6 +18,18 @@ def default_device_type() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def flush_denormals() -> None:
+    """Treat float values below ~1e-38 as zero on the CPU.
+
+    As a field sharpens, transmittances and their gradients underflow into denormal
+    floats, which x86 CPUs process up to 100x slower: measured here, an ipens-lite step
+    went from 0.17 s to 1.5 s of CPU time within 100 steps. No rendering quantity needs
+    those values. GPUs are unaffected. Threads inherit the mode from the thread that
+    creates them, so call this before torch's first parallel operation.
+    """
+    torch.set_flush_denormal(True)
+
+
 def allow_nerfstudio_checkpoints() -> None:
     """Let `torch.load(..., weights_only=True)` (the default since torch 2.6) read nerfstudio checkpoints.
 

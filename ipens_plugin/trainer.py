@@ -14,12 +14,15 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocati
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.compat import allow_nerfstudio_checkpoints, flush_denormals
 from ipens_plugin.pipeline import IPENSPipeline
 
-# Every IPENS config.yml names this module, so ns-train --load-dir, ns-viewer and ns-export
-# all import it before they call torch.load on an IPENS checkpoint.
+# ns-train imports this module through the method entry point, and every IPENS config.yml
+# names it, so ns-train --load-dir, ns-viewer and ns-export import it too: before torch.load
+# reads a checkpoint, and before torch starts its worker threads, which inherit the
+# flush-to-zero mode only if it is set first.
 allow_nerfstudio_checkpoints()
+flush_denormals()
 
 
 @dataclass
@@ -49,6 +52,7 @@ class IPENSTrainer(Trainer):
         return self._start_step >= self.config.max_num_iterations
 
     def _lift_when_trained(self, step: int) -> None:
+        """Runs inside the training loop, which already holds `train_lock`."""
         if step + 1 >= self.config.max_num_iterations:
             self._segment_and_lift()
             self.stop_training = True
@@ -57,8 +61,7 @@ class IPENSTrainer(Trainer):
         if self.pipeline.prompts is None:
             CONSOLE.print("[bold]IPENS[/bold]: no --pipeline.prompts given: radiance field only, nothing to lift")
             return
-        with self.train_lock:
-            self.pipeline.segment_and_lift()
+        self.pipeline.segment_and_lift()
 
     def train(self) -> None:
         if not self.field_is_trained:
@@ -70,5 +73,6 @@ class IPENSTrainer(Trainer):
         )
         self._init_viewer_state()
         self.step = self._start_step - 1
-        self._segment_and_lift()
+        with self.train_lock:
+            self._segment_and_lift()
         self._after_train()

@@ -1,0 +1,164 @@
+"""Lifting into the N-channel grid: 3D accuracy per class and speed, on generated rice and wheat.
+
+Accuracy follows the paper's protocol: the exported point cloud is labelled by IPENS and,
+independently, by the truth (each exported point takes the instance of the nearest
+ground-truth surface sample within 0.5 cm, else none); IoU, precision, recall and F1 are
+counted on those points per instance and summed per class (Tables 5-6).
+
+Targets (issue 4):
+- `masks` segmenter fed ground-truth masks: IoU >= 0.85 leaf/stem/panicle, >= 0.60 grain.
+- weight-free segmenter from the recorded prompts: mIoU(grain, leaf, stem) >= 0.64 on rice,
+  mIoU(panicle, leaf, stem) >= 0.90 on wheat.
+- speed, one run, same scene: linear >= 10x faster than SGD; 16 targets <= 1.5x the time
+  of 1 target; lifting <= 2x one no-grad render pass over the same rays.
+
+    .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--skip-weightfree]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+from trained_scene import trained_pipeline
+from ipens_plugin.evaluate import load_truth
+from ipens_plugin.instance_export import collect_instance_points
+from ipens_plugin.metrics import class_scores, instance_scores, transfer_labels
+from ipens_plugin.pipeline import IPENSPipeline
+from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts
+from ipens_plugin.segmenters.masks import read_label_png
+
+PAPER_CLASSES = {"rice": ("grain", "leaf", "stem"), "wheat": ("panicle", "leaf", "stem")}
+
+
+def prompts_for_all_instances(data: Path, classes: Dict[int, str]) -> PromptSet:
+    """One target per ground-truth instance, prompted by one pixel of its mask on a frame where it shows."""
+    frames = sorted((data / "gt" / "masks").glob("*.png"))
+    stems = [p.stem for p in frames]
+    meta = json.loads((data / "transforms.json").read_text())
+    order = {Path(f["file_path"]).stem: i for i, f in enumerate(meta["frames"])}
+    targets: List[TargetPrompts] = []
+    found: Dict[int, FramePrompt] = {}
+    for stem, path in zip(stems, frames):
+        labels = read_label_png(path)
+        for tid in np.unique(labels):
+            if tid == 0 or int(tid) in found or int(tid) not in classes:
+                continue
+            ys, xs = np.nonzero(labels == tid)
+            k = len(xs) // 2
+            found[int(tid)] = FramePrompt(
+                frame_index=order[stem], points_px=np.array([[xs[k], ys[k]]], np.float32), point_labels=np.array([1])
+            )
+    for tid in sorted(found):
+        targets.append(TargetPrompts(id=tid, label=classes[tid], prompts=(found[tid],)))
+    return PromptSet(targets=tuple(targets))
+
+
+def scores_3d(pipeline: IPENSPipeline, data: Path) -> Dict[str, Dict[str, float]]:
+    truth_points, truth_instance, classes, _, _ = load_truth(data)
+    views = pipeline.views
+    exported = collect_instance_points(views, pipeline.model.mask_grid, range(len(views)), stride=2)
+    truth_at_points = transfer_labels(exported.points, truth_points, truth_instance, tol=0.5)
+    ids = sorted(set(pipeline.model.mask_grid.target_ids))
+    return class_scores(instance_scores(exported.instance, truth_at_points, ids), classes)
+
+
+def print_scores(title: str, per_class: Dict[str, Dict[str, float]], targets: Dict[str, float]) -> None:
+    print(f"  {title}")
+    print(f"    {'class':8s} {'n':>4s} {'IoU':>6s} {'P':>6s} {'R':>6s} {'F1':>6s} {'mIoU':>6s}  target")
+    for cls, s in per_class.items():
+        goal = targets.get(cls)
+        mark = "" if goal is None else f"IoU >= {goal:.2f} {'met' if s['iou'] >= goal else 'MISSED'}"
+        print(
+            f"    {cls:8s} {int(s['n_instances']):4d} {s['iou']:6.3f} {s['precision']:6.3f} {s['recall']:6.3f} "
+            f"{s['f1']:6.3f} {s['miou']:6.3f}  {mark}"
+        )
+
+
+def timed_lift(pipeline: IPENSPipeline, prompts: PromptSet, method: str) -> float:
+    pipeline.config.lifting = method
+    start = time.perf_counter()
+    pipeline.lift(prompts)
+    return time.perf_counter() - start
+
+
+def render_pass_seconds(pipeline: IPENSPipeline) -> float:
+    """One no-grad render pass (rgb, depth, ...) over exactly the rays lifting visits."""
+    cameras = pipeline.datamanager.train_dataset.cameras.to(pipeline.device)
+    chunk = pipeline.config.lifting_chunk_rays
+    pipeline.model.eval()
+    start = time.perf_counter()
+    with torch.no_grad():
+        for index in range(len(cameras)):
+            if (pipeline.datamanager.camera_labels(index) < 0).all():
+                continue
+            bundle = cameras.generate_rays(camera_indices=index, keep_shape=False)
+            for first in range(0, len(bundle), chunk):
+                pipeline.model.get_outputs(bundle[first : first + chunk])
+    return time.perf_counter() - start
+
+
+def subset(prompts: PromptSet, n: int) -> PromptSet:
+    return PromptSet(targets=prompts.targets[:n])
+
+
+def run_species(species: str, steps: int, skip_weightfree: bool) -> None:
+    size = {"rice": dict(width=640, height=480), "wheat": dict(width=320, height=240)}[species]
+    pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
+    _, _, classes, _, _ = load_truth(data)
+    print(f"\n{species}: {data.name}")
+
+    everything = prompts_for_all_instances(data, classes)
+    pipeline.config.segmenter = "masks"
+    pipeline.config.masks_dir = data / "gt" / "masks"
+    pipeline.segment_and_lift(everything)
+    print_scores("masks segmenter fed ground-truth masks", scores_3d(pipeline, data),
+                 {"leaf": 0.85, "stem": 0.85, "panicle": 0.85, "grain": 0.60})
+
+    linear_all = timed_lift(pipeline, everything, "linear")
+    sgd_all = timed_lift(pipeline, everything, "sgd")
+    n_many = min(16, len(everything.targets))
+    one = timed_lift(pipeline, subset(everything, 1), "linear")
+    many = timed_lift(pipeline, subset(everything, n_many), "linear")
+    floor = render_pass_seconds(pipeline)
+    print(f"  speed ({len(everything.targets)} targets): linear {linear_all:.1f} s, SGD {sgd_all:.1f} s "
+          f"-> {sgd_all / linear_all:.1f}x (target >= 10x)")
+    print(f"  1 target {one:.1f} s, {n_many} targets {many:.1f} s -> {many / one:.2f}x (target <= 1.5x)")
+    print(f"  no-grad render pass over the same rays {floor:.1f} s; lifting / render = {linear_all / floor:.2f} "
+          f"(target <= 2)")
+
+    if skip_weightfree:
+        return
+    frames_meta = json.loads((data / "transforms.json").read_text())["frames"]
+    sizes = [(size["width"], size["height"])] * len(frames_meta)
+    prompts = load_prompts(data / "prompts.json", [f["file_path"] for f in frames_meta], sizes)
+    pipeline.config.segmenter = "weightfree"
+    pipeline.config.lifting = "linear"
+    start = time.perf_counter()
+    pipeline.segment_and_lift(prompts)
+    per_class = scores_3d(pipeline, data)
+    wanted = PAPER_CLASSES[species]
+    miou = float(np.mean([per_class[c]["iou"] for c in wanted if c in per_class]))
+    goal = 0.64 if species == "rice" else 0.90
+    print_scores(f"weight-free segmenter from the recorded prompts ({time.perf_counter() - start:.0f} s)", per_class, {})
+    print(f"  mIoU over {', '.join(wanted)}: {miou:.3f} (target >= {goal:.2f}: {'met' if miou >= goal else 'MISSED'})")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--species", nargs="+", default=["rice", "wheat"])
+    parser.add_argument("--skip-weightfree", action="store_true")
+    args = parser.parse_args()
+    for species in args.species:
+        run_species(species, args.steps, args.skip_weightfree)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""The README picture: clicks on a key frame, the carried masks of another frame, the organ point clouds.
+
+    .venv/bin/python benchmarks/overview_figure.py SCENE EXPORT --output docs/images/overview.png
+SCENE is a dataset with prompts.json and a mask cache (after a run); EXPORT an instances export.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from ipens_plugin.palette import instance_color  # noqa: E402
+from ipens_plugin.plyio import read_labelled_cloud  # noqa: E402
+
+
+def overlay(image: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    out = image.astype(np.float32) * 0.45
+    for tid in np.unique(labels):
+        if tid == 0:
+            continue
+        out[labels == tid] = 0.3 * image[labels == tid] + 0.7 * np.array(instance_color(int(tid)), np.float32)
+    return out.clip(0, 255).astype(np.uint8)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("scene", type=Path)
+    parser.add_argument("export", type=Path)
+    parser.add_argument("--output", type=Path, default=Path("docs/images/overview.png"))
+    args = parser.parse_args()
+    meta = json.loads((args.scene / "transforms.json").read_text())
+    prompts = json.loads((args.scene / "prompts.json").read_text())
+    frames = [f["file_path"] for f in meta["frames"]]
+    key = 0
+    other = len(frames) // 4
+    caches = sorted((args.scene / ".ipens_cache" / "masks").glob("*/meta.json"), key=lambda p: p.stat().st_mtime)
+    mask_dir = caches[-1].parent
+    cloud = read_labelled_cloud(args.export / "instances.ply")
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    axes[0].imshow(Image.open(args.scene / frames[key]))
+    for target in prompts["targets"]:
+        for p in target["prompts"]:
+            if p.get("frame") != key or "points" not in p:
+                continue
+            pts = np.asarray(p["points"], float)
+            labels = np.asarray(p["point_labels"])
+            colour = np.array(instance_color(target["id"])) / 255
+            axes[0].scatter(pts[labels == 1, 0], pts[labels == 1, 1], s=18, color=colour, marker="o", edgecolors="white")
+            axes[0].scatter(pts[labels == 0, 0], pts[labels == 0, 1], s=18, color=colour, marker="x")
+    axes[0].set_title("clicks on the first key frame (o positive, x negative)")
+    image = np.asarray(Image.open(args.scene / frames[other]).convert("RGB"))
+    labels = np.asarray(Image.open(mask_dir / f"{Path(frames[other]).stem}.png"))
+    axes[1].imshow(overlay(image, labels))
+    axes[1].set_title(f"masks carried to frame {other} by the field")
+    inside = cloud.instance > 0
+    colours = np.array([instance_color(int(i)) for i in cloud.instance[inside]]) / 255
+    axes[2].scatter(cloud.points[inside, 0], cloud.points[inside, 2], s=0.3, c=colours)
+    axes[2].set_aspect("equal")
+    axes[2].set_title(f"{len(np.unique(cloud.instance[inside]))} organ point clouds (side view, cm)")
+    for ax in axes[:2]:
+        ax.axis("off")
+    fig.tight_layout()
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.output, dpi=110)
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()

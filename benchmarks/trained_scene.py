@@ -1,0 +1,62 @@
+"""Shared by the benchmarks: a generated scene and an ipens-lite field trained on it, reused across runs.
+
+The field is trained by nerfstudio's own Trainer (what `ns-train ipens-lite` runs) and loaded
+back with `eval_setup`, so benchmarks measure the product, not a shortcut. Outputs live
+under benchmarks/.cache/ (ignored by git); delete it to retrain.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Tuple
+
+from nerfstudio.utils.eval_utils import eval_setup
+
+from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
+from ipens_plugin.pipeline import IPENSPipeline
+from ipens_plugin.synth import generate_scene
+
+CACHE = Path(__file__).parent / ".cache"
+
+
+def scene(species: str, seed: int = 0, frames: int = 48, width: int = 320, height: int = 240) -> Path:
+    """A generated scene under benchmarks/.cache, made once."""
+    path = CACHE / f"{species}-s{seed}-f{frames}-{width}x{height}"
+    if not (path / "transforms.json").is_file():
+        generate_scene(path, species, seed=seed, frames=frames, width=width, height=height)
+    return path
+
+
+def train_field(data: Path, steps: int, **model_overrides) -> Tuple[Path, float]:
+    """Train ipens-lite (no prompts) with nerfstudio's Trainer; returns config.yml and wall seconds."""
+    config = ipens_lite_trainer_config()
+    config.pipeline.datamanager.data = data
+    config.max_num_iterations = steps
+    for name in ("fields", "proposal_networks"):
+        config.optimizers[name]["scheduler"].max_steps = steps
+    for key, value in model_overrides.items():
+        setattr(config.pipeline.model, key, value)
+    config.vis = "tensorboard"
+    config.output_dir = CACHE / "runs"
+    config.viewer.quit_on_train_completion = True
+    config.set_timestamp()
+    config.save_config()
+    start = time.perf_counter()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    return config.get_base_dir() / "config.yml", time.perf_counter() - start
+
+
+def trained_pipeline(species: str, steps: int = 3000, **scene_args) -> Tuple[IPENSPipeline, Path]:
+    """The pipeline of a field trained on the scene (trained on first use, then loaded)."""
+    data = scene(species, **scene_args)
+    marker = data / f".trained-{steps}"
+    if marker.is_file() and Path(marker.read_text()).is_file():
+        config_path = Path(marker.read_text())
+    else:
+        config_path, _ = train_field(data, steps)
+        marker.write_text(str(config_path))
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    return pipeline, data
