@@ -27,7 +27,7 @@ from ipens_plugin.lifting import RayChunk, VoteAccumulator, lift_sgd
 from ipens_plugin.mask_cache import MaskCache, mask_cache_key_parts
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.prompts import PromptSet, load_prompts
-from ipens_plugin.residual import ResidualConfig
+from ipens_plugin.residual import ResidualConfig, kernel_for_height
 from ipens_plugin.segmenters.base import FrameLabels, Segmenter
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 
@@ -63,8 +63,8 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     sam2: SAM2Options = field(default_factory=SAM2Options)
     residual: bool = True
     """Residual handling (close then open) on every mask, as in the paper."""
-    residual_kernel: int = 5
-    """Side in pixels of the square structuring element of residual handling."""
+    residual_kernel: Optional[int] = None
+    """Side in pixels of residual handling's square kernel; default the paper's 5 px per 720 px of image height."""
     lifting: Literal["linear", "sgd"] = "linear"
     """linear: one pass of votes (fast, default); sgd: the paper's SGD on L_proj."""
     lifting_lambda: float = 1.0
@@ -109,7 +109,8 @@ class IPENSPipeline(VanillaPipeline):
             from ipens_plugin.segmenters.sam2 import find_checkpoint
 
             find_checkpoint(config.sam2.config, config.sam2.checkpoint)
-        ResidualConfig(enabled=config.residual, kernel_size=config.residual_kernel)
+        if config.residual_kernel is not None:
+            ResidualConfig(enabled=config.residual, kernel_size=config.residual_kernel)
         super().__init__(config, device, test_mode, world_size, local_rank, grad_scaler)
         self.data_dir = data_dir
         self._views: Optional[FieldViews] = None
@@ -171,7 +172,8 @@ class IPENSPipeline(VanillaPipeline):
         """Per-frame label images of every target, from the mask cache when the inputs are unchanged."""
         frames = load_dataset_frames(self.data_dir)
         segmenter = self.make_segmenter()
-        residual = ResidualConfig(enabled=self.config.residual, kernel_size=self.config.residual_kernel)
+        kernel = self.config.residual_kernel or kernel_for_height(min(h for _, h in frames.sizes_wh))
+        residual = ResidualConfig(enabled=self.config.residual, kernel_size=kernel)
         cache = MaskCache(self.config.mask_cache_dir or self.data_dir / ".ipens_cache" / "masks")
         key_parts = mask_cache_key_parts(frames, prompts, segmenter, residual)
         if segmenter.depends_on_field:

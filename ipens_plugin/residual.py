@@ -15,6 +15,19 @@ import cv2
 import numpy as np
 
 DEFAULT_KERNEL_SIZE = 5
+PAPER_IMAGE_HEIGHT_PX = 720
+"""The paper's 5x5 kernel was used on 1280x720 frames."""
+
+
+def kernel_for_height(image_height_px: int, kernel_at_paper_size: int = DEFAULT_KERNEL_SIZE) -> int:
+    """The paper's kernel scaled to an image height: odd, at least 1 (1 leaves masks unchanged).
+
+    Opening with a k x k kernel erases every structure thinner than k pixels. At 1280x720 a
+    rice stem is wider than 5 px; at 320x240 it is 1-3 px, and the unscaled 5x5 opening
+    deletes every stem and most leaves. Scaling keeps the paper's intent at any resolution.
+    """
+    scaled = kernel_at_paper_size * image_height_px / PAPER_IMAGE_HEIGHT_PX
+    return max(1, int(2 * round((scaled - 1) / 2) + 1))
 
 
 def _kernel(kernel_size: int) -> np.ndarray:

@@ -102,3 +102,15 @@ def test_config_switch_and_key():
     assert ResidualConfig().cache_key() != ResidualConfig(kernel_size=3).cache_key()
     assert ResidualConfig(enabled=False).cache_key() != ResidualConfig().cache_key()
     assert set(ResidualConfig().apply_all({0: labels, 4: labels})) == {0, 4}
+
+
+def test_kernel_scales_with_image_height_and_keeps_thin_organs():
+    from ipens_plugin.residual import kernel_for_height
+
+    assert kernel_for_height(720) == 5
+    assert kernel_for_height(1080) == 7
+    assert kernel_for_height(240) == 1
+    stem = np.zeros((240, 320), dtype=np.uint8)
+    stem[20:220, 150:152] = 1
+    assert not residual_binary(stem, 5).any()
+    assert residual_binary(stem, kernel_for_height(240)).sum() == stem.sum()
