@@ -7,11 +7,13 @@ field is already trained, it only segments and lifts, then saves.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Type
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
+from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from ipens_plugin.compat import allow_nerfstudio_checkpoints, flush_denormals
@@ -73,6 +75,8 @@ class IPENSTrainer(Trainer):
         )
         self._init_viewer_state()
         self.step = self._start_step - 1
+        start = time.perf_counter()
         with self.train_lock:
             self._segment_and_lift()
+        writer.put_time(name="IPENS segment and lift (s)", duration=time.perf_counter() - start, step=self.step)
         self._after_train()

@@ -73,7 +73,11 @@ def test_load_dir_only_lifts(trained):
         root,
     )
     assert "lifting only" in again.stdout and "(sgd)" in again.stdout
-    assert "Step (% Done)" not in again.stdout
+    newest = _latest_run(root / "runs")
+    assert newest != config
+    assert [p.name for p in (newest.parent / "nerfstudio_models").glob("*.ckpt")] == ["step-000000079.ckpt"]
+    state = _checkpoint(newest)["pipeline"]
+    assert float(state["_model.mask_grid.scores"].float().max()) > 0
 
 
 def test_ns_export_instances_and_traits(trained):
