@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,3 +36,38 @@ def atomic_write_bytes(final_path: Path, data: bytes) -> None:
     """Write `data` to `final_path` atomically."""
     with atomic_path(final_path) as tmp:
         tmp.write_bytes(data)
+
+
+def replace_directory(built: Path, final: Path) -> None:
+    """Rename the finished folder `built` to `final`; an old `final` is moved aside first, deleted after."""
+    if not final.exists():
+        os.replace(built, final)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".old", dir=final.parent))
+    os.replace(final, old / final.name)
+    try:
+        os.replace(built, final)
+    except OSError:
+        os.replace(old / final.name, final)
+        raise
+    finally:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def atomic_directory(final: Path) -> Iterator[Path]:
+    """Yield an empty folder beside `final`; it becomes `final` only if the block succeeds.
+
+    Callers decide beforehand whether an existing `final` may be replaced; it is replaced
+    whole, never mixed with new files.
+    """
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    try:
+        built = work / final.name
+        built.mkdir()
+        yield built
+        replace_directory(built, final)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

@@ -14,16 +14,13 @@ ASCII vertex data as written by Open3D, trimesh, CloudCompare and this module.
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ipens_plugin.atomic import atomic_write_bytes
+from ipens_plugin.atomic import atomic_directory, atomic_write_bytes
 from ipens_plugin.palette import instance_color
 
 DEFAULT_UNITS = "unit"
@@ -262,9 +259,7 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarra
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise FileExistsError(f"{out_dir} exists and is not empty; pass overwrite=True to replace it")
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
+    with atomic_directory(out_dir) as tmp:
         write_ply_vertices(tmp / "instances.ply", _labelled_fields(points, colors, inst, sc))
         (tmp / "instances").mkdir()
         entries = []
@@ -277,27 +272,7 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarra
                                                 inst[sel], sc[sel]))
             entries.append({"id": tid, "label": label, "n_points": k, "color": list(color)})
         (tmp / "instances.json").write_text(json.dumps({"units": str(units), "targets": entries}, indent=2) + "\n")
-        _swap_dir_into_place(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
-
-
-def _swap_dir_into_place(tmp: Path, out_dir: Path) -> None:
-    """Rename `tmp` to `out_dir`; an existing `out_dir` is moved aside first and deleted after."""
-    if not out_dir.exists():
-        os.rename(tmp, out_dir)
-        return
-    old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=out_dir.parent))
-    old.rmdir()
-    os.rename(out_dir, old)
-    try:
-        os.rename(tmp, out_dir)
-    except OSError:
-        os.rename(old, out_dir)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _find_field(fields: Dict[str, np.ndarray], candidates: Sequence[str]) -> Optional[str]:

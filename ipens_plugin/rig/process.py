@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ipens_plugin.atomic import replace_directory
 from ipens_plugin.dataset import DEFAULT_UNITS
 from ipens_plugin.rig.errors import RigError
 from ipens_plugin.rig.frames import FrameSource, open_source, select_keyframes
@@ -156,20 +157,10 @@ def process(input_path: Path, out: Path, opts: ProcessOptions) -> ProcessReport:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.rig-", dir=out.parent))
     try:
         report = _process_into(Path(input_path), tmp, out, opts)
-        _swap_into_place(tmp / "dataset", out)
+        replace_directory(tmp / "dataset", out)
         return report
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _swap_into_place(built: Path, out: Path) -> None:
-    if out.exists():
-        old = out.parent / f".{out.name}.rig-old-{os.getpid()}"
-        os.replace(out, old)
-        os.replace(built, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(built, out)
 
 
 def run_sfm_or_fail(*args, **kwargs) -> SfmResult:

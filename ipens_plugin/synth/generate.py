@@ -20,9 +20,6 @@ height): the same arguments give byte-identical files.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -32,6 +29,7 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
+from ipens_plugin.atomic import atomic_directory
 from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts, save_prompts
 from ipens_plugin.synth import noise
 from ipens_plugin.synth import organs as og
@@ -83,25 +81,9 @@ def generate_scene(
         raise SynthError(f"{out_dir} exists and is not a folder")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise SynthError(f"{out_dir} is not empty; pass --overwrite to replace it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
+    with atomic_directory(out_dir) as tmp:
         _write_scene(tmp, species, seed, frames, width, height, progress)
-        _swap_into_place(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
-
-
-def _swap_into_place(tmp: Path, out_dir: Path) -> None:
-    if out_dir.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=out_dir.parent))
-        os.replace(out_dir, trash / "old")
-        os.replace(tmp, out_dir)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, out_dir)
 
 
 def build_scene(species: str, seed: int, frames: int, width: int, height: int) -> Tuple[Plant, Renderer, Camera, np.ndarray]:
