@@ -42,7 +42,7 @@ def trained(tmp_path_factory):
         "--pipeline.rear-frame-check", "False",
         "--output-dir", str(root / "runs"),
     ]
-    train = _run(["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "80", *common], root)
+    train = _run(["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "300", *common], root)
     first_config = _latest_run(root / "runs")
     return root, scene, common, train, first_config
 
@@ -68,14 +68,14 @@ def test_training_lifts_and_saves_the_grid(trained):
 def test_load_dir_only_lifts(trained):
     root, scene, common, _, config = trained
     again = _run(
-        ["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "80",
+        ["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "300",
          "--load-dir", str(config.parent / "nerfstudio_models"), "--pipeline.lifting", "sgd", *common],
         root,
     )
     assert "lifting only" in again.stdout and "(sgd)" in again.stdout
     newest = _latest_run(root / "runs")
     assert newest != config
-    assert [p.name for p in (newest.parent / "nerfstudio_models").glob("*.ckpt")] == ["step-000000079.ckpt"]
+    assert [p.name for p in (newest.parent / "nerfstudio_models").glob("*.ckpt")] == ["step-000000299.ckpt"]
     state = _checkpoint(newest)["pipeline"]
     assert float(state["_model.mask_grid.scores"].float().max()) > 0
 
