@@ -139,3 +139,35 @@ def project_to_local_planes(points: np.ndarray, k: int = 40, iterations: int = 2
         offset = np.einsum("ni,ni->n", pts - centroid, normal)
         pts = pts - offset[:, None] * normal
     return pts
+
+
+def project_to_local_quadrics(points: np.ndarray, k: int = 40, iterations: int = 1) -> np.ndarray:
+    """Move each point onto the least-squares quadric height field of its k nearest neighbours (MLS, degree 2).
+
+    For solids: a plane fit over a curved patch sits inside the surface (by about r^2 / 2R for a
+    patch of radius r on a surface of radius R), so plane projection shrinks a grain or spike; the
+    quadric h = c0 + c1 x + c2 y + c3 x^2 + c4 xy + c5 y^2 in the patch's PCA frame follows the
+    curvature and removes only the scatter across the surface.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    k = min(k, len(pts))
+    if k < 10:
+        return pts.copy()
+    for _ in range(iterations):
+        _, idx = cKDTree(pts).query(pts, k=k)
+        nb = pts[idx]
+        centroid = nb.mean(axis=1)
+        centred = nb - centroid[:, None, :]
+        _, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+        frame = np.transpose(evecs[:, :, ::-1], (0, 2, 1))  # rows: t1, t2, normal
+        local = np.einsum("nkj,nij->nki", centred, frame)
+        x, y, h = local[..., 0], local[..., 1], local[..., 2]
+        design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+        gram = np.einsum("nki,nkj->nij", design, design) + 1e-12 * np.eye(6)
+        coef = np.linalg.solve(gram, np.einsum("nki,nk->ni", design, h))
+        own = np.einsum("nj,nij->ni", pts - centroid, frame)
+        ox, oy = own[:, 0], own[:, 1]
+        own_design = np.stack([np.ones_like(ox), ox, oy, ox * ox, ox * oy, oy * oy], axis=-1)
+        height = np.einsum("ni,ni->n", own_design, coef)
+        pts = centroid + ox[:, None] * frame[:, 0] + oy[:, None] * frame[:, 1] + height[:, None] * frame[:, 2]
+    return pts
