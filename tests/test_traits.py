@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from ipens_plugin.plyio import write_instances
-from ipens_plugin.traits.leaf import arap_flatten, leaf_width
+from ipens_plugin.traits.leaf import arap_flatten, leaf_width, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
-from ipens_plugin.traits.preprocess import config_for, mean_spacing, preprocess, voxel_downsample
+from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
+                                            project_to_local_quadrics, voxel_downsample)
+from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
 from ipens_plugin.traits.table import COLUMNS, REQUIRED_COLUMNS, compute_traits
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
 
@@ -171,7 +173,7 @@ def test_degenerate_inputs_give_empty_values_and_notes() -> None:
 def _write_export(tmp_path: Path) -> Path:
     rng = np.random.default_rng(9)
     leaf = rectangle(12, 1.0, 300, rng) + [0, 0, 5]
-    grain = ellipsoid_surface(0.35, 0.15, 0.1, 3000, rng) + [3, 3, 3]
+    grain = area_uniform_ellipsoid(np.array([0.35, 0.15, 0.1]), 3000, rng) + [3, 3, 3]
     stem = np.stack([0.2 * np.cos(t := rng.random(6000) * 6.3), 0.2 * np.sin(t), rng.random(6000) * 20], 1) + [-3, 0, 0]
     pts = np.vstack([leaf, grain, stem, rng.random((100, 3)) * 30])
     inst = np.concatenate([np.full(len(leaf), 1), np.full(len(grain), 2), np.full(len(stem), 3), np.zeros(100)]).astype(np.int32)
@@ -212,3 +214,73 @@ def test_ipens_traits_command_on_export_and_folder(tmp_path: Path) -> None:
     assert rows2[1]["length"] == rows[1]["length"] and rows2[2]["volume"] == rows[2]["volume"]
     res = _run_cli([str(tmp_path / "missing.ply"), "--output", str(tmp_path / "t3.csv")])
     assert res.returncode == 2 and "no such" in res.stderr
+
+
+def jittered_plane(sigma: float, rng: np.random.Generator, size: float = 10.0, density: float = 400.0) -> np.ndarray:
+    n = int(size * size * density)
+    pts = np.stack([rng.random(n) * size, rng.random(n) * size, np.zeros(n)], 1)
+    return pts + rng.normal(scale=sigma, size=pts.shape)
+
+
+def test_noise_estimate_recovers_sigma_on_a_jittered_plane() -> None:
+    rng = np.random.default_rng(3)
+    assert estimate_noise(jittered_plane(0.0, rng)) < 1e-6
+    for sigma in (0.02, 0.1):
+        assert estimate_noise(jittered_plane(sigma, rng)) == pytest.approx(sigma, rel=0.1)
+
+
+def area_uniform_ellipsoid(semi: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n points spread uniformly by area on an ellipsoid (rejection on the sphere map's area element)."""
+    d = rng.normal(size=(4 * n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    w = np.sqrt(((d / semi) ** 2).sum(axis=1))
+    return (d[rng.random(len(d)) < w / w.max()] * semi)[:n]
+
+
+def test_noise_aware_ellipsoid_fit_undoes_the_jitter() -> None:
+    rng = np.random.default_rng(4)
+    semi = np.array([0.35, 0.15, 0.1])  # a 7 x 3 x 2 mm rice grain, in cm
+    true = 4 / 3 * np.pi * semi.prod()
+    clean = area_uniform_ellipsoid(semi, 20000, rng)
+    assert fit_ellipsoid_noisy(clean).volume == pytest.approx(true, rel=0.01)
+    for sigma, tol in ((0.05, 0.03), (0.1, 0.1)):  # 0.5 mm and 1 mm: a quarter and half of the grain's thickness
+        noisy = clean + rng.normal(scale=sigma, size=clean.shape)
+        fit = fit_ellipsoid_noisy(noisy)
+        assert fit.volume == pytest.approx(true, rel=tol)
+        assert fit.sigma == pytest.approx(sigma, rel=0.05)
+        assert alpha_solid(noisy, mean_spacing(noisy)).volume > 2 * true  # what the plain solid does with it
+
+
+def test_quadric_projection_denoises_without_shrinking() -> None:
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(6000, 3))
+    sphere = d / np.linalg.norm(d, axis=1, keepdims=True) * (1.0 + rng.normal(scale=0.03, size=(6000, 1)))
+    quad = np.linalg.norm(project_to_local_quadrics(sphere, 40), axis=1)
+    plane = np.linalg.norm(project_to_local_planes(sphere, 40, iterations=1), axis=1)
+    assert quad.std() < 0.4 * 0.03
+    assert abs(quad.mean() - 1.0) < 0.003 < abs(plane.mean() - 1.0)
+
+
+def test_section_widths_from_variance_ignore_in_plane_noise() -> None:
+    rng = np.random.default_rng(6)
+    strip = rectangle(20, 1.5, 400, rng)[:, :2]
+    noisy = strip + rng.normal(scale=0.1, size=strip.shape)
+    widths, areas, _ = robust_section_widths(noisy, strip, sigma=0.1)
+    assert np.median(widths[5:-5]) == pytest.approx(1.5, rel=0.02)
+    assert areas.sum() == pytest.approx(30.0, rel=0.03)
+    raw_extent = np.ptp(noisy[(noisy[:, 0] > 9) & (noisy[:, 0] < 10), 1])
+    assert raw_extent > 1.5 + 0.2  # min/max across a section grows by the noise
+
+
+def test_noisy_leaf_and_grain_rows_stay_close() -> None:
+    rng = np.random.default_rng(7)
+    leaf = rectangle(20, 1.5, 400, rng)
+    leaf = leaf + rng.normal(scale=0.1, size=leaf.shape)
+    row = compute_traits(leaf, "leaf", "cm")
+    assert row["width"] == pytest.approx(1.5, rel=0.08) and row["area"] == pytest.approx(30.0, rel=0.08)
+    assert row["width_mesh"] > 1.1 * 1.5  # the mesh's rim follows the jitter
+    assert row["noise_sigma"] == pytest.approx(0.1, rel=0.2)
+    grain = area_uniform_ellipsoid(np.array([0.35, 0.15, 0.1]), 3000, rng)
+    row = compute_traits(grain, "grain", "cm")
+    assert row["volume"] == pytest.approx(4 / 3 * np.pi * 0.35 * 0.15 * 0.1, rel=0.05)
+    assert row["volume_alpha"] > 0 and row["volume_ellipsoid"] == row["volume"]

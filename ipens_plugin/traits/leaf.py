@@ -14,7 +14,11 @@ Width (paper s2-s4): PCA direction w of the flat coordinates, n cross-sections p
 across its range; each section's width is the extent of the mesh edges it cuts (exact linear
 interpolation on the mesh), and the leaf width is the widest section. `width` takes the widest
 of the section profile after a 3-section running median (one noisy section does not set it);
-`width_max_raw` is the paper's plain maximum.
+`width_max_raw` is the paper's plain maximum. Both follow the mesh's rim, which noise pushes out.
+
+Noise-robust width and area (`dense_chart`, `robust_section_widths`): every input point is mapped
+into the flattening, and slabs across the leaf give a width from the points' variance less the
+noise variance, and an area from those widths and the points' counts.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from scipy.ndimage import median_filter
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import factorized
+from scipy.spatial import cKDTree
 
 from ipens_plugin.traits.length import Centerline
 from ipens_plugin.traits.meshing import check_manifold
@@ -203,3 +208,65 @@ def leaf_width(uv: np.ndarray, faces: np.ndarray, n_sections: int = 100) -> Tupl
     if widths.max() <= 0:
         raise TraitError("degenerate shape (flattened leaf has no width)")
     return float(median_filter(widths, size=3, mode="nearest").max()), float(widths.max())
+
+
+def dense_chart(vertices: np.ndarray, uv: np.ndarray, dense: np.ndarray, k: int = 12) -> np.ndarray:
+    """[M, 2] flat coordinates of the full-density points `dense` [M, 3] near a flattened mesh (vertices [N, 3], uv [N, 2]).
+
+    Each dense point takes the flat coordinates of its nearest vertex plus its offset in that vertex's
+    tangent plane, mapped by the vertex's local linear map (least squares over its k nearest vertices);
+    the offset along the normal (noise across the sheet) is dropped.
+    """
+    tree = cKDTree(vertices)
+    k = min(k, len(vertices))
+    _, idx = tree.query(vertices, k=k)
+    d3 = vertices[idx] - vertices[:, None, :]
+    d2 = uv[idx] - uv[:, None, :]
+    _, _, vt = np.linalg.svd(d3, full_matrices=False)
+    tangent = vt[:, :2, :]  # [N, 2, 3]
+    t_off = np.einsum("nkj,nij->nki", d3, tangent)  # [N, k, 2]
+    gram = np.einsum("nki,nkj->nij", t_off, t_off) + 1e-12 * np.eye(2)
+    jac = np.linalg.solve(gram, np.einsum("nki,nkj->nij", t_off, d2))  # [N, 2, 2]: tangent offset -> uv offset
+    _, near = tree.query(dense, k=1)
+    off = np.einsum("mj,mij->mi", dense - vertices[near], tangent[near])
+    return uv[near] + np.einsum("mi,mij->mj", off, jac[near])
+
+
+def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.0, n_sections: int = 50,
+                          min_points: int = 20, reliable_fraction: float = 0.5) -> Tuple[np.ndarray, np.ndarray, float]:
+    """(widths [n], areas [n], section step) of a flat sheet from the spread of its points, corrected for noise.
+
+    Sections are slabs perpendicular to the PCA axis of `axis_uv`. Across a slab of a uniformly
+    sampled strip of width W the points are uniform, with variance W^2 / 12; in-plane noise of
+    standard deviation `sigma` adds sigma^2, so W = sqrt(12 (var - sigma^2)). All of a slab's points
+    carry the estimate (its relative error is about sqrt(0.2 / n)), where the extreme points of the
+    paper's min/max grow with the noise and a quantile pair uses few points near the edge. A slab's
+    area is W x step where W is at least `reliable_fraction` of the widest; narrower slabs (a
+    tapering tip, where the width changes within the slab, or the noise blurred past an end) take
+    the area of their points at the density (points per unit area) of the nearest reliable slab, so
+    no point's area is lost and one-sided density changes are followed. Slabs with fewer than
+    `min_points` points get width 0.
+    """
+    centred = axis_uv - axis_uv.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    w = vt[0]
+    a = uv @ w
+    b = uv @ np.array([-w[1], w[0]])
+    lo, hi = a.min(), a.max()
+    step = (hi - lo) / n_sections
+    bins = np.minimum(((a - lo) / max(step, 1e-12)).astype(np.int64), n_sections - 1)
+    counts = np.bincount(bins, minlength=n_sections).astype(np.float64)
+    sums = np.bincount(bins, weights=b, minlength=n_sections)
+    sq = np.bincount(bins, weights=b * b, minlength=n_sections)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = sq / counts - (sums / counts) ** 2
+    widths = np.where(counts >= min_points, np.sqrt(12.0 * np.clip(np.nan_to_num(var) - sigma ** 2, 0.0, None)), 0.0)
+    areas = widths * step
+    good = np.flatnonzero((widths > 0) & (widths >= reliable_fraction * widths.max()))
+    if len(good):
+        density = counts[good] / areas[good]
+        bad = np.setdiff1d(np.arange(n_sections), good)
+        if len(bad):
+            nearest = np.argmin(np.abs(good[None, :] - bad[:, None]), axis=1)
+            areas[bad] = counts[bad] / density[nearest]
+    return widths, areas, float(step)

@@ -1,12 +1,22 @@
 """Trait rows per organ (rules from the label) and the trait table (CONTRACTS §5).
 
 Rules (label, case-insensitive; a few synonyms accepted):
-- grain, panicle (spike, ear): `volume` (alpha-complex solid), with `volume_voxels` (paper),
-  `volume_hull` (convex hull) and the surface's `area_hull`/`area_repaired`/`area` as extras.
+- grain: `volume` = the noise-aware ellipsoid fit of all finite points (`volume_ellipsoid`,
+  `shape.fit_ellipsoid_noisy`, with its `noise_sigma`) when its moments fit within
+  ELLIPSOID_MAX_MISFIT, else the alpha-complex solid (`volume_alpha`). A rice grain is close to an
+  ellipsoid, and the fit removes the noise from the second moments, while any solid around jittered
+  points inflates by the jitter (1 mm is half a grain's thickness).
+- panicle (spike, ear): `volume` = the alpha-complex solid of the points after quadric MLS
+  projection (`preprocess.project_to_local_quadrics`); `volume_alpha` is the solid without it.
+- grain, panicle extras: `volume_voxels` (paper), `volume_hull` (convex hull) and the surface's
+  `area_hull`/`area_repaired`/`area`.
 - leaf (blade): `area`, `length`, `width`, with `area_hull`, `area_repaired`, `area_subdivided`
-  (the paper's three area stages; `area` = `area_subdivided` + the rim correction of
-  RIM_INSET_VOXELS), `length_walk`
-  (paper's greedy walk), `width_max_raw` (paper's plain maximum) and `arap_energy`.
+  (the paper's three area stages), `length_walk` (paper's greedy walk), `width_max_raw` (paper's
+  plain maximum) and `arap_energy`. `width` and `area` come from the full-density points mapped into
+  the ARAP flattening, slab by slab (`leaf.robust_section_widths`): width from the points' spread
+  across the slab corrected by the estimated noise (`noise_sigma`, `shape.estimate_noise`), area
+  from the widths and point counts. The mesh-rim estimates they replace are kept as `width_mesh`
+  and `area_mesh` (`area_subdivided` + the rim correction of RIM_INSET_VOXELS).
 - stem (culm, tiller): `length`, with `length_walk`.
 - anything else: the generic figures `volume`, `area` (closed surface) and `length` (axis).
 Every figure that cannot be computed is left empty and the `note` column says why.
@@ -23,15 +33,20 @@ from typing import Callable, Dict, Iterable, List, Optional
 import numpy as np
 
 from ipens_plugin.atomic import atomic_write_text
-from ipens_plugin.traits.leaf import arap_flatten, leaf_width, midrib_chart
+from scipy.ndimage import median_filter
+from scipy.spatial import cKDTree
+
+from ipens_plugin.traits.leaf import arap_flatten, dense_chart, leaf_width, midrib_chart, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import boundary_length, loop_subdivide, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
-                                            project_to_local_planes, voxel_downsample)
+                                            project_to_local_planes, project_to_local_quadrics, voxel_downsample)
+from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
 from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
 
 REQUIRED_COLUMNS = ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
-EXTRA_COLUMNS = ["area_hull", "area_repaired", "area_subdivided", "volume_voxels", "volume_hull", "length_walk", "width_max_raw",
+EXTRA_COLUMNS = ["area_hull", "area_repaired", "area_subdivided", "area_mesh", "width_mesh", "volume_alpha",
+                 "volume_ellipsoid", "noise_sigma", "volume_voxels", "volume_hull", "length_walk", "width_max_raw",
                  "arap_energy", "alpha", "voxel_size", "n_points_used", "note"]
 COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS
 
@@ -44,7 +59,14 @@ MIN_POINTS = {"grain": 20, "panicle": 20, "leaf": 30, "stem": 15, "other": 20}
 RIM_INSET_VOXELS = 1.0 / 3.0
 """Mean inset of a down-sampled sheet's outermost points from its true rim, in voxel edges (a rim voxel's
 centroid lies inside the edge; measured on flat and curved strips, 0.33 +- 0.02). `area` adds
-perimeter x inset to the subdivided mesh area and `width` adds twice the inset."""
+perimeter x inset to the subdivided mesh area (`area_mesh`) and `width_mesh` adds twice the inset."""
+SOLID_MLS_NEIGHBORS = 40
+"""Panicle points are moved onto the quadric fitted to their 40 nearest neighbours (a ~3 mm patch at the 0.5 mm
+voxel) before the alpha solid: the scatter across the surface would otherwise inflate the solid."""
+ELLIPSOID_MAX_MISFIT = 0.1
+"""A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree within 10 % RMS, else the alpha solid."""
+WIDTH_SMOOTH_SECTIONS = 9
+"""Running median over the robust section widths (of 50) before taking the widest: one slab's quantile scatter does not set it."""
 LEAF_ALPHA_SPACINGS = 2.5
 """Leaf alpha radius in units of the median point spacing: bridges the sampling gaps, not the rim's notches."""
 
@@ -72,13 +94,29 @@ class _Row:
             self.notes.append(f"{what}: failed ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})")
 
 
-def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, object]) -> Dict[str, float]:
+def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, object], rule: str,
+           dense: np.ndarray) -> Dict[str, float]:
     solid = alpha_solid(points, spacing)
     keep["solid"] = solid
     if solid.note:
         keep["note"] = solid.note
-    return {"volume": solid.volume, "volume_hull": convex_hull_volume(points), "alpha": solid.alpha,
-            "volume_voxels": volume_voxels(len(points), voxel)}
+    out = {"volume": solid.volume, "volume_alpha": solid.volume, "volume_hull": convex_hull_volume(points),
+           "alpha": solid.alpha, "volume_voxels": volume_voxels(len(points), voxel)}
+    if rule == "panicle" and len(points) > SOLID_MLS_NEIGHBORS:
+        smooth = project_to_local_quadrics(points, SOLID_MLS_NEIGHBORS)
+        out["volume"] = alpha_solid(smooth, mean_spacing(smooth)).volume
+    elif rule == "grain":
+        try:
+            fit = fit_ellipsoid_noisy(dense)
+        except TraitError as err:
+            keep["note"] = f"{keep['note']}; {err}" if "note" in keep else str(err)
+        else:
+            out["volume_ellipsoid"], out["noise_sigma"] = fit.volume, fit.sigma
+            if fit.residual <= ELLIPSOID_MAX_MISFIT:
+                out["volume"] = fit.volume
+            else:
+                keep["note"] = f"ellipsoid misfit {fit.residual:.2f}; volume = alpha solid"
+    return out
 
 
 def _solid_area(points: np.ndarray, keep: Dict[str, object]) -> Dict[str, float]:
@@ -91,7 +129,7 @@ def _solid_area(points: np.ndarray, keep: Dict[str, object]) -> Dict[str, float]
     return {"area_hull": area_hull, "area_repaired": area_hull, "area": mesh_area(sub_v, sub_f)}
 
 
-def _leaf(points: np.ndarray, spacing: float, voxel: float) -> Dict[str, float]:
+def _leaf(points: np.ndarray, spacing: float, voxel: float, dense: np.ndarray) -> Dict[str, float]:
     line = centerline(points, spacing)
     chart = midrib_chart(points, line, bin_width=max(3.0 * spacing, line.length / 100.0))
     faces_alpha, faces_rep = sheet_alpha_mesh(points, chart, alpha=LEAF_ALPHA_SPACINGS * spacing)
@@ -99,10 +137,21 @@ def _leaf(points: np.ndarray, spacing: float, voxel: float) -> Dict[str, float]:
     sub_v, sub_f = loop_subdivide(points, faces_rep, 1)
     out["area_subdivided"] = mesh_area(sub_v, sub_f)
     rim = RIM_INSET_VOXELS * voxel
-    out["area"] = out["area_subdivided"] + boundary_length(points, faces_rep) * rim
+    out["area_mesh"] = out["area_subdivided"] + boundary_length(points, faces_rep) * rim
     arap = arap_flatten(points, faces_rep, chart)
-    width, out["width_max_raw"] = leaf_width(arap.uv, faces_rep)
-    out["width"] = width + 2.0 * rim
+    width_mesh, out["width_max_raw"] = leaf_width(arap.uv, faces_rep)
+    out["width_mesh"] = width_mesh + 2.0 * rim
+    used = np.unique(faces_rep.reshape(-1))
+    # noise from every finite point (the median ignores floaters), then drop the floaters, keeping the
+    # points the noise carried off the sheet (a tight cut would truncate the scatter it corrects for)
+    out["noise_sigma"] = estimate_noise(dense)
+    near, _ = cKDTree(points[used]).query(dense, k=1)
+    dense = dense[near <= max(LEAF_ALPHA_SPACINGS * spacing, 4.0 * out["noise_sigma"])]
+    widths, areas, _ = robust_section_widths(dense_chart(points, arap.uv, dense), arap.uv[used], out["noise_sigma"])
+    if widths.max() <= 0:
+        raise TraitError("degenerate shape (flattened leaf has no width)")
+    out["width"] = float(median_filter(widths, size=WIDTH_SMOOTH_SECTIONS, mode="nearest").max())
+    out["area"] = float(areas.sum())
     out["arap_energy"] = arap.energy
     return out
 
@@ -141,17 +190,17 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     if spacing <= 0:
         row.notes.append("degenerate shape (coincident points)")
     elif rule in ("grain", "panicle"):
-        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep))
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw))
         row.attempt("area", lambda: _solid_area(pts, keep))
     elif rule == "leaf":
         row.attempt("length", lambda: _length(pts, spacing))
         row.attempt("length_walk", lambda: _walk(pts))
-        row.attempt("leaf surface", lambda: _leaf(pts, spacing, config.voxel_size))
+        row.attempt("leaf surface", lambda: _leaf(pts, spacing, config.voxel_size, raw))
     elif rule == "stem":
         row.attempt("length", lambda: _length(pts, spacing))
         row.attempt("length_walk", lambda: _walk(pts))
     else:
-        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep))
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw))
         row.attempt("area", lambda: _solid_area(pts, keep))
         row.attempt("length", lambda: _length(pts, spacing))
     if "note" in keep:
