@@ -31,11 +31,10 @@ from dataclasses import dataclass
 from typing import Callable, Dict, Iterable, List, Optional
 
 import numpy as np
-
-from ipens_plugin.atomic import atomic_write_text
-from scipy.ndimage import median_filter
+from scipy.ndimage import uniform_filter1d
 from scipy.spatial import cKDTree
 
+from ipens_plugin.atomic import atomic_write_text
 from ipens_plugin.traits.leaf import arap_flatten, dense_chart, leaf_width, midrib_chart, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import boundary_length, loop_subdivide, mesh_area, sheet_alpha_mesh
@@ -65,8 +64,12 @@ SOLID_MLS_NEIGHBORS = 40
 voxel) before the alpha solid: the scatter across the surface would otherwise inflate the solid."""
 ELLIPSOID_MAX_MISFIT = 0.1
 """A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree within 10 % RMS, else the alpha solid."""
-WIDTH_SMOOTH_SECTIONS = 9
-"""Running median over the robust section widths (of 50) before taking the widest: one slab's quantile scatter does not set it."""
+WIDTH_SMOOTH_SECTIONS = 5
+"""Running mean over the 50 slab widths before taking the widest: one slab's scatter does not set it, and a
+window of a tenth of the leaf keeps the peak of a tapering blade (a 9-slab median cut it by 2-4 %)."""
+AREA_SLAB_POINTS = 80
+"""Points per slab for the leaf area (10 to 50 slabs): a slab's variance is then good to ~10 %, and 50 slabs of a
+sparse leaf (200 pts/cm^2) left many below the 20-point minimum and cost it 7 %."""
 LEAF_ALPHA_SPACINGS = 2.5
 """Leaf alpha radius in units of the median point spacing: bridges the sampling gaps, not the rim's notches."""
 
@@ -145,12 +148,16 @@ def _leaf(points: np.ndarray, spacing: float, voxel: float, dense: np.ndarray) -
     # noise from every finite point (the median ignores floaters), then drop the floaters, keeping the
     # points the noise carried off the sheet (a tight cut would truncate the scatter it corrects for)
     out["noise_sigma"] = estimate_noise(dense)
-    near, _ = cKDTree(points[used]).query(dense, k=1)
+    near, _ = cKDTree(points).query(dense, k=1)
     dense = dense[near <= max(LEAF_ALPHA_SPACINGS * spacing, 4.0 * out["noise_sigma"])]
-    widths, areas, _ = robust_section_widths(dense_chart(points, arap.uv, dense), arap.uv[used], out["noise_sigma"])
+    flat = dense_chart(points, arap.uv, dense)
+    widths, _, _ = robust_section_widths(flat, arap.uv[used], out["noise_sigma"])
+    # the area sums every slab, so it takes slabs of ~AREA_SLAB_POINTS points; the width keeps 50 slabs
+    n_area = int(np.clip(len(flat) // AREA_SLAB_POINTS, 10, 50))
+    _, areas, _ = robust_section_widths(flat, arap.uv[used], out["noise_sigma"], n_sections=n_area)
     if widths.max() <= 0:
         raise TraitError("degenerate shape (flattened leaf has no width)")
-    out["width"] = float(median_filter(widths, size=WIDTH_SMOOTH_SECTIONS, mode="nearest").max())
+    out["width"] = float(uniform_filter1d(widths, size=WIDTH_SMOOTH_SECTIONS, mode="nearest").max())
     out["area"] = float(areas.sum())
     out["arap_energy"] = arap.energy
     return out
