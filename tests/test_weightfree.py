@@ -16,6 +16,7 @@ from ipens_plugin.segmenters.weightfree import (
     carry_labels,
     grow_labels,
     grow_with_negatives,
+    photo_error,
     refine_labels,
     segment_surfaces,
     surface_graph,
@@ -176,3 +177,23 @@ def test_cache_key_covers_every_setting():
     assert len(keys) == 4
     assert WeightFreeConfig(class_max_cost_cm=(("grain", 1.5),)).max_cost_for("Grain") == pytest.approx(1.5)
     assert WeightFreeConfig().max_cost_for("leaf") == WeightFreeConfig().max_cost_cm
+
+
+def test_refine_leaves_labels_of_one_colour_alone():
+    image = np.full((10, 10, 3), (30, 160, 40), np.uint8)
+    image[:, 8:] = (90, 90, 200)
+    labels = np.zeros((10, 10), np.uint16)
+    labels[:, :3] = 1
+    labels[:, 3:8] = 2  # two green leaves side by side, blue background
+    np.testing.assert_array_equal(refine_labels(labels, image, radius=2, bins=8, iterations=3), labels)
+
+
+def test_an_untrained_field_is_reported():
+    points = np.zeros((4, 6, 3))
+    points[..., 0] = np.arange(6) * 0.1
+    surface = flat_surface(points)  # renders black
+    photo = np.full((4, 6, 3), 100, np.uint8)
+    assert photo_error([surface], [photo]) == pytest.approx(100.0)
+    prompts = PromptSet(targets=(TargetPrompts(1, "leaf", (FramePrompt(0, np.array([[1, 1]], np.float32), np.array([1])),)),))
+    with pytest.warns(UserWarning, match="train longer"):
+        segment_surfaces([surface], [photo], prompts, WeightFreeConfig(voxel_cm=0.1), 1.0)

@@ -28,6 +28,7 @@ only renders the frames and calls them.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Dict, List, Sequence, Tuple
 
@@ -78,6 +79,8 @@ class WeightFreeConfig:
     """A pixel changes label when the new label's colour model beats its own by this log-likelihood ratio."""
     refine_iterations: int = 2
     """Rounds of refinement (a label moves at most `refine_radius_px` per round)."""
+    warn_photo_error: float = 12.0
+    """Warn when the field's renders differ from the photos by more than this mean absolute error (RGB 0-255)."""
 
     def max_cost_for(self, label: str) -> float:
         """Cost limit (cm) of a target with this label."""
@@ -300,6 +303,16 @@ def prompt_seeds(
     return positives, negatives
 
 
+def photo_error(surfaces: List[FrameSurface], images: List[np.ndarray]) -> float:
+    """Mean absolute RGB difference (0-255) between the field's renders and the photos at the rendered pixels."""
+    total, count = 0.0, 0
+    for surface, image in zip(surfaces, images):
+        photo = image[:: surface.stride, :: surface.stride][: surface.rgb.shape[0], : surface.rgb.shape[1]]
+        total += float(np.abs(surface.rgb.astype(np.float32) - photo.astype(np.float32)).sum())
+        count += photo.size
+    return total / max(count, 1)
+
+
 def segment_surfaces(
     surfaces: List[FrameSurface], images: List[np.ndarray], prompts: PromptSet, config: WeightFreeConfig, units_per_cm_: float
 ) -> FrameLabels:
@@ -307,6 +320,13 @@ def segment_surfaces(
     cfg = config
     voxel = cfg.voxel_cm * units_per_cm_
     tolerance = cfg.carry_tolerance_voxels * voxel
+    error = photo_error(surfaces, images)
+    if error > cfg.warn_photo_error:
+        warnings.warn(
+            f"weight-free: the field's renders differ from the photos by {error:.1f}/255 on average "
+            f"(> {cfg.warn_photo_error:g}); its surface is likely wrong and the masks will be poor: train longer",
+            stacklevel=2,
+        )
     cloud = build_surface_cloud(surfaces, images, voxel, cfg.min_opacity)
     graph = surface_graph(cloud, cfg.neighbours, cfg.max_edge_voxels * voxel, cfg.colour_weight, cfg.max_colour_step)
     positives, negatives = prompt_seeds(prompts, surfaces, cloud, cfg.min_opacity, tolerance)
