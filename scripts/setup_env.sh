@@ -26,7 +26,8 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$wanted" ]; then
   echo "setup: installing Python packages into .venv (first run takes a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip
   # One torch for everything: this build first, then packages that accept it.
-  .venv/bin/python -m pip install -q "${IPENS_TORCH_SPEC:-torch==2.14.1 torchvision==0.29.1}"
+  # shellcheck disable=SC2086  # the spec is a list of requirements
+  .venv/bin/python -m pip install -q ${IPENS_TORCH_SPEC:-torch==2.14.1 torchvision==0.29.1}
   # sam2's own requirements would pull another torch; its real needs are in pyproject.toml.
   SAM2_BUILD_CUDA=0 .venv/bin/python -m pip install -q --no-deps "sam2==1.1.0"
   .venv/bin/python -m pip install -q -e ".[dev]"
