@@ -20,6 +20,7 @@ The weight-free settings were tuned on seed 1; report on other seeds.
 
     .venv/bin/python benchmarks/bench_segmenters.py [--seeds 0 2] [--species rice wheat] [--steps 3000]
         [--render-stride 1] [--size rice=640x480] [--picture]
+    .venv/bin/python benchmarks/bench_segmenters.py --oracle ...   # weight-free steps on ray-cast depth, no field
 """
 
 from __future__ import annotations
@@ -35,14 +36,16 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from trained_scene import trained_pipeline  # noqa: E402
+from trained_scene import scene, trained_pipeline  # noqa: E402
+
+from ipens_plugin.field_views import FrameSurface  # noqa: E402
 
 from ipens_plugin.prompts import PromptSet, load_prompts  # noqa: E402
 from ipens_plugin.residual import ResidualConfig  # noqa: E402
 from ipens_plugin.segmenters.base import FrameLabels  # noqa: E402
 from ipens_plugin.segmenters.frames import DatasetFrameSource  # noqa: E402
 from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter, read_label_png  # noqa: E402
-from ipens_plugin.segmenters.weightfree import WeightFreeSegmenter  # noqa: E402
+from ipens_plugin.segmenters.weightfree import WeightFreeConfig, WeightFreeSegmenter, segment_surfaces  # noqa: E402
 
 CLASSES = ("leaf", "stem", "panicle", "grain")
 TARGETS = {"leaf": 0.70, "stem": 0.70, "panicle": 0.70, "grain": 0.40}
@@ -150,6 +153,47 @@ def run_scene(species: str, seed: int, frames: int, sam2_reason: Optional[str], 
     return labels, gt, source, prompts, rows
 
 
+def oracle_surfaces(species: str, seed: int, frames: int, width: int, height: int) -> List[FrameSurface]:
+    """Per-pixel surface points ray-cast from the generator's own meshes: what a perfect field would give.
+
+    A diagnostic of the segmenter's steps 2-6 apart from the field; the segmenter itself
+    never sees this (it gets FrameSurfaces, as from any field).
+    """
+    from ipens_plugin.synth.generate import build_scene
+
+    _, renderer, camera, poses = build_scene(species, seed, frames, width, height)
+    jj, ii = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+    out = []
+    for c2w in poses:
+        hits, dirs = renderer._cast_pixels(ii + 0.5, jj + 0.5, c2w, camera)
+        t = hits["t_hit"].astype(np.float64)
+        ok = np.isfinite(t)
+        points = np.where(ok[:, None], c2w[:3, 3] + dirs * np.where(ok, t, 0.0)[:, None], np.nan).reshape(height, width, 3)
+        out.append(FrameSurface(points.astype(np.float32), np.zeros((height, width, 3), np.uint8),
+                                ok.reshape(height, width).astype(np.float32), None, 1))
+    return out
+
+
+def run_oracle(species: str, seed: int, frames: int, config: WeightFreeConfig) -> None:
+    width, height = SIZES[species]
+    data = scene(species, seed=seed, frames=frames, width=width, height=height)
+    source = DatasetFrameSource(data)
+    dataset = source.dataset
+    prompts = load_prompts(data / "prompts.json", dataset.file_paths, dataset.sizes_wh)
+    gt = gt_masks(data, len(dataset), dataset.file_paths)
+    surfaces = oracle_surfaces(species, seed, frames, width, height)
+    images = [source.image(i) for i in range(len(dataset))]
+    start = time.perf_counter()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # oracle surfaces carry no rendered colour
+        labels = segment_surfaces(surfaces, images, prompts, config, 1.0)
+    per_frame = (time.perf_counter() - start) / len(dataset)
+    print_rows(f"{species} seed {seed}, {len(dataset)} frames at {width}x{height}, ORACLE depth (ray-cast meshes, no field)",
+               [("weightfree steps 2-6", per_frame_ious(labels, gt, prompts), per_frame)])
+
+
 def picture(path: Path, scenes) -> None:
     """A few frames of each scene: photo, weight-free masks over it, ground truth over it."""
     import matplotlib
@@ -194,11 +238,17 @@ def main() -> None:
     parser.add_argument("--render-stride", type=int, default=1, help="weight-free: render every n-th pixel")
     parser.add_argument("--size", action="append", default=[], metavar="SPECIES=WxH", help="e.g. rice=320x240")
     parser.add_argument("--picture", action="store_true", help="write docs/images/masks_over_frames.png")
+    parser.add_argument("--oracle", action="store_true", help="only the weight-free steps on ray-cast (perfect) depth, no field")
     args = parser.parse_args()
     for item in args.size:
         species, size = item.split("=")
         width, height = size.lower().split("x")
         SIZES[species] = (int(width), int(height))
+    if args.oracle:
+        for species in args.species:
+            for seed in args.seeds:
+                run_oracle(species, seed, args.frames, WeightFreeConfig())
+        return
     sam2_reason = find_sam2()
     if sam2_reason:
         print(f"sam2: skipped ({sam2_reason})")

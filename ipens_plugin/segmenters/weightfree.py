@@ -57,7 +57,7 @@ class WeightFreeConfig:
     """k of the surface graph."""
     max_edge_voxels: float = 3.0
     """Graph edges longer than this many voxels are dropped (they would jump across gaps)."""
-    colour_weight: float = 6.0
+    colour_weight: float = 20.0
     """How much a colour step (RGB in [0, 1], Euclidean) multiplies an edge's cost: exp(w * step)."""
     max_colour_step: float = 10.0
     """Edges whose colour step exceeds this are cut (RGB distance in [0, 1] units; >= 1.8 cuts none)."""
