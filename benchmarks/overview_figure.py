@@ -1,7 +1,8 @@
-"""The README picture: clicks on a key frame, the carried masks of another frame, the organ point clouds.
+"""The README picture: clicks on a key frame, the masks of another frame, the organ point clouds.
 
-    .venv/bin/python benchmarks/overview_figure.py SCENE EXPORT --output docs/images/overview.png
-SCENE is a dataset with prompts.json and a mask cache (after a run); EXPORT an instances export.
+    .venv/bin/python benchmarks/overview_figure.py SCENE MASKS CLOUD --output docs/images/overview.png
+SCENE: a dataset with prompts.json; MASKS: a folder of label PNGs (a mask cache entry, or a
+generated scene's gt/masks); CLOUD: a labelled cloud (an instances.ply, or gt/surface.ply).
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ def overlay(image: np.ndarray, labels: np.ndarray) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("scene", type=Path)
-    parser.add_argument("export", type=Path)
+    parser.add_argument("masks", type=Path)
+    parser.add_argument("cloud", type=Path)
     parser.add_argument("--output", type=Path, default=Path("docs/images/overview.png"))
     args = parser.parse_args()
     meta = json.loads((args.scene / "transforms.json").read_text())
@@ -41,9 +43,7 @@ def main() -> None:
     frames = [f["file_path"] for f in meta["frames"]]
     key = 0
     other = len(frames) // 4
-    caches = sorted((args.scene / ".ipens_cache" / "masks").glob("*/meta.json"), key=lambda p: p.stat().st_mtime)
-    mask_dir = caches[-1].parent
-    cloud = read_labelled_cloud(args.export / "instances.ply")
+    cloud = read_labelled_cloud(args.cloud)
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     axes[0].imshow(Image.open(args.scene / frames[key]))
@@ -58,9 +58,9 @@ def main() -> None:
             axes[0].scatter(pts[labels == 0, 0], pts[labels == 0, 1], s=18, color=colour, marker="x")
     axes[0].set_title("clicks on the first key frame (o positive, x negative)")
     image = np.asarray(Image.open(args.scene / frames[other]).convert("RGB"))
-    labels = np.asarray(Image.open(mask_dir / f"{Path(frames[other]).stem}.png"))
+    labels = np.asarray(Image.open(args.masks / f"{Path(frames[other]).stem}.png"))
     axes[1].imshow(overlay(image, labels))
-    axes[1].set_title(f"masks carried to frame {other} by the field")
+    axes[1].set_title(f"organ masks, frame {other}")
     inside = cloud.instance > 0
     colours = np.array([instance_color(int(i)) for i in cloud.instance[inside]]) / 255
     axes[2].scatter(cloud.points[inside, 0], cloud.points[inside, 2], s=0.3, c=colours)
