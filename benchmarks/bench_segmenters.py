@@ -35,6 +35,9 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from ipens_plugin.compat import flush_denormals  # noqa: E402
+
+flush_denormals()  # before torch's first parallel operation (renders slow down ~10x otherwise)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trained_scene import scene, trained_pipeline  # noqa: E402
 
