@@ -117,6 +117,19 @@ def mean_spacing(points: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
+def _neighbourhood_frames(pts: np.ndarray, k: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's k nearest neighbours about their centroid [N, k, 3], the centroid [N, 3], PCA axes [N, 3, 3].
+
+    The axes are the columns of the last two dimensions, by ascending variance (column 0: the normal).
+    """
+    _, idx = cKDTree(pts).query(pts, k=k)
+    neighbours = pts[idx]
+    centroid = neighbours.mean(axis=1)
+    centred = neighbours - centroid[:, None, :]
+    _, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+    return centred, centroid, evecs
+
+
 def project_to_local_planes(points: np.ndarray, k: int = 40, iterations: int = 2) -> np.ndarray:
     """Move each point onto the least-squares plane of its k nearest neighbours (moving least squares, degree 1).
 
@@ -129,12 +142,7 @@ def project_to_local_planes(points: np.ndarray, k: int = 40, iterations: int = 2
     if k < 4:
         return pts.copy()
     for _ in range(iterations):
-        _, idx = cKDTree(pts).query(pts, k=k)
-        nb = pts[idx]
-        centroid = nb.mean(axis=1)
-        centred = nb - centroid[:, None, :]
-        cov = np.einsum("nki,nkj->nij", centred, centred)
-        _, evecs = np.linalg.eigh(cov)
+        _, centroid, evecs = _neighbourhood_frames(pts, k)
         normal = evecs[:, :, 0]
         offset = np.einsum("ni,ni->n", pts - centroid, normal)
         pts = pts - offset[:, None] * normal
@@ -154,11 +162,7 @@ def project_to_local_quadrics(points: np.ndarray, k: int = 40, iterations: int =
     if k < 10:
         return pts.copy()
     for _ in range(iterations):
-        _, idx = cKDTree(pts).query(pts, k=k)
-        nb = pts[idx]
-        centroid = nb.mean(axis=1)
-        centred = nb - centroid[:, None, :]
-        _, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+        centred, centroid, evecs = _neighbourhood_frames(pts, k)
         frame = np.transpose(evecs[:, :, ::-1], (0, 2, 1))  # rows: t1, t2, normal
         local = np.einsum("nkj,nij->nki", centred, frame)
         x, y, h = local[..., 0], local[..., 1], local[..., 2]
