@@ -109,7 +109,7 @@ def subset(prompts: PromptSet, n: int) -> PromptSet:
 
 
 def run_species(species: str, steps: int, skip_weightfree: bool) -> None:
-    size = {"rice": dict(width=640, height=480), "wheat": dict(width=320, height=240)}[species]
+    size = dict(width=320, height=240)
     pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
     _, _, classes, _, _ = load_truth(data)
     print(f"\n{species}: {data.name}")

@@ -20,6 +20,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from trained_scene import scene, train_field
+from ipens_plugin.coordinates import training_to_dataset_points
 from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
 from ipens_plugin.synth.generate import read_surface_ply
 from nerfstudio.engine.optimizers import Optimizers
@@ -56,20 +57,26 @@ def rays_per_second(data: Path, steps: int, warmup: int = 3, **model_overrides) 
     return steps * config.pipeline.datamanager.train_num_rays_per_batch / (time.perf_counter() - start)
 
 
-def surface_accuracy(pipeline, data: Path, tolerance_cm: float = 0.5) -> Tuple[float, int]:
-    """Fraction of exported surface points (plant region) within tolerance of the true surface."""
-    truth, _, _ = read_surface_ply(data / "gt" / "surface.ply")
-    lo, hi = truth.min(axis=0) - 1.0, truth.max(axis=0) + 1.0
+def surface_accuracy(pipeline, data: Path, tolerance_cm: float = 0.5) -> Tuple[float, float, int]:
+    """Of the points an export keeps (opaque pixels inside the mask grid's box, the plant's box by
+    default): the fraction within tolerance of the true surface (plant, pot, soil), the same
+    fraction over points whose nearest true sample is a plant organ, and the number of points."""
+    truth, _, truth_instance = read_surface_ply(data / "gt" / "surface.ply")
     tree = cKDTree(truth)
     views = pipeline.views
-    distances = []
+    box = training_to_dataset_points(pipeline.grid_aabb().double(), views.transform_3x4, views.scale).numpy()
+    lo, hi = box.min(axis=0), box.max(axis=0)
+    distances, organ = [], []
     for index in range(len(views)):
         surface = views.render(index, stride=2)
         points = surface.points_dataset[surface.accumulation >= 0.9]
         points = points[((points >= lo) & (points <= hi)).all(axis=1)]
-        distances.append(tree.query(points)[0])
-    distances = np.concatenate(distances)
-    return float((distances <= tolerance_cm).mean()), len(distances)
+        d, nearest = tree.query(points)
+        distances.append(d)
+        organ.append(truth_instance[nearest] > 0)
+    distances, organ = np.concatenate(distances), np.concatenate(organ)
+    within = distances <= tolerance_cm
+    return float(within.mean()), float(within[organ].mean()), len(distances)
 
 
 def main() -> None:
@@ -84,7 +91,7 @@ def main() -> None:
     with torch.no_grad():
         metrics = pipeline.get_average_eval_image_metrics()
     lite_rays = args.steps * 2048 / wall
-    fraction, n_points = surface_accuracy(pipeline, data)
+    fraction, organ_fraction, n_points = surface_accuracy(pipeline, data)
 
     stock = rays_per_second(data, steps=5, **STOCK_NERFACTO)
     shrunk = rays_per_second(data, steps=10, **SHRUNK_NERFACTO)
@@ -92,7 +99,8 @@ def main() -> None:
 
     print(f"ipens-lite: {args.steps} steps in {wall:.0f} s wall (target <= 600 s incl. setup)")
     print(f"held-out PSNR: {metrics['psnr']:.2f} dB (target >= 24), SSIM {metrics['ssim']:.3f}")
-    print(f"points within 0.5 cm of the true surface: {100 * fraction:.1f} % of {n_points} (target >= 80 %)")
+    print(f"exported points within 0.5 cm of the true surface: {100 * fraction:.1f} % of {n_points} (target >= 80 %); "
+          f"of those nearest a plant organ: {100 * organ_fraction:.1f} %")
     print(f"training rays/s: ipens-lite {lite_steady:.0f} steady ({lite_rays:.0f} over the whole run incl. setup)")
     print(f"                 stock nerfacto (torch) {stock:.0f}  -> ratio {lite_steady / stock:.1f}x")
     print(f"                 shrunk nerfacto (8 lv, 2^15, 32 hidden) {shrunk:.0f}  -> ratio {lite_steady / shrunk:.1f}x")

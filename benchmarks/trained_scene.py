@@ -7,6 +7,7 @@ under benchmarks/.cache/ (ignored by git); delete it to retrain.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from pathlib import Path
 from typing import Tuple
@@ -49,10 +50,15 @@ def train_field(data: Path, steps: int, **model_overrides) -> Tuple[Path, float]
     return config.get_base_dir() / "config.yml", time.perf_counter() - start
 
 
+def lite_config_digest() -> str:
+    """Short digest of the ipens-lite model settings: a cached field trained with others is not reused."""
+    return hashlib.sha256(repr(ipens_lite_trainer_config().pipeline.model).encode()).hexdigest()[:10]
+
+
 def trained_pipeline(species: str, steps: int = 3000, **scene_args) -> Tuple[IPENSPipeline, Path]:
     """The pipeline of a field trained on the scene (trained on first use, then loaded)."""
     data = scene(species, **scene_args)
-    marker = data / f".trained-{steps}"
+    marker = data / f".trained-{steps}-{lite_config_digest()}"
     if marker.is_file() and Path(marker.read_text()).is_file():
         config_path = Path(marker.read_text())
     else:

@@ -4,6 +4,9 @@ Masks arrive as label images keyed by dataset frame index (transforms.json order
 target ids as values. Here they become per-training-image channel maps at the training
 images' resolution (1..N = channel of a target, 0 = none, -1 = no information), served
 per ray in `batch["mask_labels"]` and per camera for lifting.
+
+It also finds the plant's box from the training cameras alone (`object_box.py`) and hands
+it to the model in the train dataset's metadata, before the model is built.
 """
 
 from __future__ import annotations
@@ -20,9 +23,13 @@ from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, Va
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 from torch import Tensor
 
+from ipens_plugin.error_sampling import ErrorGuidedPixelSampler, ErrorGuidedPixelSamplerConfig
+from ipens_plugin.object_box import common_view_box
 from ipens_plugin.segmenters.base import FrameLabels
 
 NO_INFORMATION = -1
+OBJECT_AABB_KEY = "ipens_object_aabb"
+"""Key of the plant's training-frame box [2, 3] in the train dataset's metadata (read by the model)."""
 
 
 @dataclass
@@ -31,6 +38,7 @@ class IPENSDataManagerConfig(VanillaDataManagerConfig):
 
     _target: Type = field(default_factory=lambda: IPENSDataManager)
     dataparser: NerfstudioDataParserConfig = field(default_factory=NerfstudioDataParserConfig)
+    pixel_sampler: ErrorGuidedPixelSamplerConfig = field(default_factory=ErrorGuidedPixelSamplerConfig)
 
 
 def channel_map(labels: np.ndarray, target_ids: Sequence[int], size_hw: Tuple[int, int]) -> np.ndarray:
@@ -52,6 +60,14 @@ class IPENSDataManager(VanillaDataManager):
     def setup_train(self) -> None:
         super().setup_train()
         self.train_masks: Optional[Tensor] = None
+        self._last_train_batch: Optional[Dict] = None
+        cameras = self.train_dataset.cameras
+        self.train_dataset.metadata[OBJECT_AABB_KEY] = common_view_box(
+            cameras.camera_to_worlds,
+            torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
+            torch.cat([cameras.width, cameras.height], dim=-1),
+            self.train_dataset.scene_box.aabb,
+        )
 
     @property
     def data_dir(self) -> Path:
@@ -90,4 +106,14 @@ class IPENSDataManager(VanillaDataManager):
         if self.train_masks is not None:
             indices = batch["indices"].to(self.train_masks.device).long()
             batch["mask_labels"] = self.train_masks[indices[:, 0], indices[:, 1], indices[:, 2]]
+        self._last_train_batch = batch
         return ray_bundle, batch
+
+    def record_train_errors(self, rgb: Tensor) -> None:
+        """Tell an error-guided pixel sampler how wrong the last batch's rendered colours `rgb` [N, 3] were."""
+        sampler = self.train_pixel_sampler
+        batch = self._last_train_batch
+        if not isinstance(sampler, ErrorGuidedPixelSampler) or batch is None:
+            return
+        target = batch["image"][..., :3].to(rgb.device)
+        sampler.record_errors(batch["indices"], ((rgb.detach() - target) ** 2).mean(dim=-1))

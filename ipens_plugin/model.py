@@ -2,6 +2,8 @@
 
 The radiance field is nerfstudio's nerfacto (the paper's choice); `ipens-lite` only
 configures it for a CPU. The model adds:
+- `object_aabb`, the plant's box in the training frame (from the datamanager, see
+  `object_box.py`): the mask grid's default region and the plane field's fine region;
 - `mask_grid`, saved in the checkpoint, filled by lifting (see `lifting.py`);
 - `sample_weights`, the no-grad density pass lifting and export need (no colour MLP);
 - per-ray mask outputs `ipens_masks` [R, N] and `ipens_instances` (an RGB view of the
@@ -19,6 +21,7 @@ from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
 from ipens_plugin.compat import no_lpips_download
+from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
 from ipens_plugin.lifting import assign_instances, render_masks
 from ipens_plugin.mask_grid import MaskGrid
@@ -34,10 +37,20 @@ class IPENSModelConfig(NerfactoModelConfig):
     """nerfacto: nerfstudio's hash-grid field (the paper's); planes: the CPU-practical plane field."""
     plane_resolutions: Tuple[int, ...] = (64, 128, 256)
     """Feature-plane resolutions of the plane field (only with field_backend=planes)."""
+    plane_object_resolutions: Tuple[int, ...] = ()
+    """Resolutions of the plane field's fine planes over the object box (none: scene planes only)."""
+    plane_density_grid_resolution: int = 0
+    """Voxels per side of the plane field's log-density grid over the object box (0: none)."""
+    plane_direction_sh_levels: int = 4
+    """Spherical-harmonic levels of the view direction in the plane field's colour (1: view-independent)."""
     plane_channels: int = 8
     """Feature channels per plane resolution of the plane field."""
     proposal_plane_resolutions: Tuple[int, ...] = (32, 64)
     """Feature-plane resolutions of each proposal network (only with field_backend=planes)."""
+    proposal_plane_object_resolutions: Tuple[int, ...] = ()
+    """Resolutions of each proposal network's planes over the object box."""
+    proposal_density_grid_resolution: int = 0
+    """Voxels per side of each proposal network's log-density grid over the object box (0: none)."""
     mask_grid_resolution: int = 128
     """Voxels per side of the N-channel mask grid."""
     mask_score_threshold: float = 0.0
@@ -52,9 +65,11 @@ class IPENSModel(NerfactoModel):
     def populate_modules(self) -> None:
         with no_lpips_download():
             super().populate_modules()
+        object_aabb = self.kwargs["metadata"].get(OBJECT_AABB_KEY, self.scene_box.aabb)
+        self.register_buffer("object_aabb", torch.as_tensor(object_aabb).detach().clone().float())
         if self.config.field_backend == "planes":
             self._use_plane_fields()
-        self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.scene_box.aabb)
+        self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.object_aabb)
         self._captured: Optional[Tuple[Tensor, RaySamples]] = None
         self.renderer_expected_depth.register_forward_hook(self._capture_final_samples, with_kwargs=True)
 
@@ -62,14 +77,24 @@ class IPENSModel(NerfactoModel):
         """Swap nerfacto's hash-grid field and proposal networks for plane fields; the rest stays nerfacto."""
         cfg = self.config
         self.field = PlaneField(
+            self.object_aabb,
             resolutions=cfg.plane_resolutions,
+            object_resolutions=cfg.plane_object_resolutions,
+            density_grid_resolution=cfg.plane_density_grid_resolution,
+            direction_sh_levels=cfg.plane_direction_sh_levels,
             channels=cfg.plane_channels,
             hidden_dim=cfg.hidden_dim,
             hidden_dim_color=cfg.hidden_dim_color,
             average_init_density=cfg.average_init_density,
         )
         self.proposal_networks = torch.nn.ModuleList(
-            PlaneDensityField(resolutions=cfg.proposal_plane_resolutions, average_init_density=cfg.average_init_density)
+            PlaneDensityField(
+                self.object_aabb,
+                resolutions=cfg.proposal_plane_resolutions,
+                object_resolutions=cfg.proposal_plane_object_resolutions,
+                density_grid_resolution=cfg.proposal_density_grid_resolution,
+                average_init_density=cfg.average_init_density,
+            )
             for _ in range(cfg.num_proposal_iterations)
         )
         self.density_fns = [network.density_fn for network in self.proposal_networks]

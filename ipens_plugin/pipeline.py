@@ -74,7 +74,8 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     lifting_chunk_rays: int = 1 << 14
     """Rays rendered at once while lifting (the paper's 2^14)."""
     grid_bounds: Optional[Tuple[float, float, float, float, float, float]] = None
-    """Crop of the mask grid: x0 y0 z0 x1 y1 z1 in the dataset frame and units; default the scene box."""
+    """Crop of the mask grid: x0 y0 z0 x1 y1 z1 in the dataset frame and units; default the plant's box
+    (the volume nearly every camera sees, object_box.py)."""
     mask_cache_dir: Optional[Path] = None
     """Where per-frame masks are cached; default DATA/.ipens_cache/masks."""
     rear_frame_check: bool = True
@@ -125,6 +126,11 @@ class IPENSPipeline(VanillaPipeline):
             outputs = self.datamanager.train_dataparser_outputs
             self._views = FieldViews(self.model, self.data_dir, outputs.dataparser_transform, outputs.dataparser_scale)
         return self._views
+
+    def get_train_loss_dict(self, step: int):
+        outputs, losses, metrics = super().get_train_loss_dict(step)
+        self.datamanager.record_train_errors(outputs["rgb"])
+        return outputs, losses, metrics
 
     def get_training_callbacks(self, attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
         callbacks = super().get_training_callbacks(attributes)
@@ -202,9 +208,9 @@ class IPENSPipeline(VanillaPipeline):
         return digest.hexdigest()[:16]
 
     def grid_aabb(self) -> torch.Tensor:
-        """[2, 3] training-frame box of the mask grid: the scene box, or `grid_bounds` moved there."""
+        """[2, 3] training-frame box of the mask grid: the object box, or `grid_bounds` moved there."""
         if self.config.grid_bounds is None:
-            return self.model.scene_box.aabb.detach().clone().float()
+            return self.model.object_aabb.detach().clone().float()
         x0, y0, z0, x1, y1, z1 = self.config.grid_bounds
         corners = torch.tensor(
             [[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], dtype=torch.float64

@@ -513,8 +513,8 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
             handle.remove()
         self._markers = []
         self._fill_marker_points()
-        extent = float((self._pipeline.model.scene_box.aabb[1] - self._pipeline.model.scene_box.aabb[0]).max())
-        size = 0.012 * extent * VISER_SCALE
+        extent = float((self._pipeline.model.object_aabb[1] - self._pipeline.model.object_aabb[0]).max())
+        size = 0.02 * extent * VISER_SCALE
         for k, click in enumerate(self.editor.clicks):
             if click.point_training is None:
                 continue

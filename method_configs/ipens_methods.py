@@ -1,9 +1,10 @@
 """The `ipens` and `ipens-lite` methods, registered through the `nerfstudio.method_configs` entry point.
 
 - `ipens`: the paper's settings — nerfacto radiance field, 30k steps, for a GPU.
-- `ipens-lite`: the same model and pipeline configured for 2 CPU cores: a small torch hash
-  grid, one proposal network, fewer samples per ray, no per-step evaluation. See
-  docs/cpu.md for the figures behind each choice.
+- `ipens-lite`: the same model and pipeline configured for 2 CPU cores: feature planes
+  with a fine log-density grid over the plant's box instead of hash grids, one proposal
+  network, fewer samples per ray, no per-step evaluation. See docs/cpu.md for the figures
+  behind each choice.
 
 Both pick the device automatically (an explicit `--machine.device-type` still wins) and
 bind the viewer to 127.0.0.1 (`--viewer.websocket-host 0.0.0.0` exposes it).
@@ -70,7 +71,7 @@ LITE_STEPS = 3000
 
 
 def ipens_lite_trainer_config() -> IPENSTrainerConfig:
-    """A CPU-practical preset of the same model: small torch hash grids, few samples, no eval during training."""
+    """A CPU-practical preset of the same model: plane fields, few samples, no eval during training."""
     return IPENSTrainerConfig(
         method_name="ipens-lite",
         steps_per_eval_batch=1_000_000,
@@ -84,6 +85,12 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
             datamanager=IPENSDataManagerConfig(train_num_rays_per_batch=2048, eval_num_rays_per_batch=2048),
             model=IPENSModelConfig(
                 field_backend="planes",
+                plane_resolutions=(64, 128, 256),
+                plane_object_resolutions=(128,),
+                plane_density_grid_resolution=192,
+                plane_direction_sh_levels=2,
+                proposal_plane_resolutions=(32, 64),
+                proposal_density_grid_resolution=96,
                 implementation="torch",
                 num_levels=8,
                 base_res=16,
@@ -119,5 +126,5 @@ ipens_method = MethodSpecification(
 
 ipens_lite_method = MethodSpecification(
     config=ipens_lite_trainer_config(),
-    description="IPENS on a CPU: a small hash-grid nerfacto that trains in minutes on 2 cores, same pipeline.",
+    description="IPENS on a CPU: nerfacto with plane fields that trains in minutes on 2 cores, same pipeline.",
 )

@@ -87,18 +87,20 @@ def test_ns_export_instances_and_traits(trained):
     meta = json.loads((out / "instances.json").read_text())
     assert meta["units"] == "cm"
     cloud = read_labelled_cloud(out / "instances.ply")
-    # A 300-step field of a 128x96 scene resolves the booth, not yet the 1-px organs, so this
-    # checks the plumbing and the frames; lifting accuracy is measured by benchmarks/bench_lifting.py.
-    assert len(cloud.points) > 500 and np.isfinite(cloud.score).all()
+    # A 300-step field of a 128x96 scene hardly resolves the 1-px organs, so this checks the
+    # plumbing and the frames; lifting accuracy is measured by benchmarks/bench_lifting.py.
+    assert len(cloud.points) > 50 and np.isfinite(cloud.score).all()
     assert set(np.unique(cloud.instance)) <= {0, *[t["id"] for t in meta["targets"]]}
     assert sum(t["n_points"] for t in meta["targets"]) == int((cloud.instance > 0).sum())
     read_back = o3d.io.read_point_cloud(str(out / "instances.ply"))
     assert len(read_back.points) == len(cloud.points)
     per_target = sorted((out / "instances").glob("*.ply"))
     assert len(per_target) == len(meta["targets"])
-    # back in the dataset frame (cm): inside the scene box around the pot at the origin, not in
-    # nerfstudio's unit-sized training frame
-    assert np.abs(cloud.points[:, :2]).max() < 80 and cloud.points[:, 2].max() > 20
+    # back in the dataset frame (cm), not nerfstudio's unit-sized training frame, and cropped to
+    # the plant's box (found from the cameras) around the pot at the origin: no booth walls
+    # (at +-100 cm) and no floor (z = 0)
+    assert np.abs(cloud.points[:, :2]).max() < 60 and cloud.points[:, 2].max() > 15
+    assert cloud.points[:, 2].min() > 0.5
 
     with pytest.raises(AssertionError):
         _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)

@@ -33,26 +33,64 @@ _PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 class MultiPlaneEncoding(nn.Module):
     """Features of points in [-1, 1]^3: per resolution, the product of three bilinear plane lookups."""
 
-    def __init__(self, resolutions: Sequence[int], channels: int) -> None:
+    def __init__(self, resolutions: Sequence[int], channels: int, padding_mode: str = "border") -> None:
         super().__init__()
         self.planes = nn.ParameterList(
             [nn.Parameter(torch.empty(3, channels, r, r).uniform_(0.1, 0.5)) for r in resolutions]
         )
+        self.padding_mode = padding_mode
         self.out_dim = channels * len(resolutions)
 
     def forward(self, positions: Tensor) -> Tensor:
-        """[P, 3] in [-1, 1] -> [P, channels * len(resolutions)]."""
+        """[P, 3] in [-1, 1] -> [P, channels * len(resolutions)] (outside: border values, or 0 with "zeros")."""
         coords = torch.stack([positions[:, list(axes)] for axes in _PLANE_AXES])[:, :, None, :]
         features = []
         for planes in self.planes:
-            sampled = F.grid_sample(planes, coords, mode="bilinear", padding_mode="border", align_corners=True)
+            sampled = F.grid_sample(planes, coords, mode="bilinear", padding_mode=self.padding_mode, align_corners=True)
             features.append(sampled[..., 0].prod(dim=0).T)
         return torch.cat(features, dim=-1)
 
 
-def _contract(ray_samples: RaySamples, contraction: SceneContraction) -> Tensor:
-    """Contracted sample positions scaled to [-1, 1]^3, flattened to [P, 3]."""
-    return (contraction(ray_samples.frustums.get_positions()) / 2.0).reshape(-1, 3)
+class SceneAndObjectEncoding(nn.Module):
+    """Contracted planes over the whole scene, fine planes and a density voxel grid over the object box.
+
+    The planes' product cannot give every thin leaf its own density without ghosts where
+    their projections overlap; a voxel grid of log-density over the object box can, and is
+    one fused trilinear `grid_sample` (DVGO's explicit density). It starts at 0, so it only
+    adds what the planes cannot express.
+    """
+
+    def __init__(
+        self,
+        resolutions: Sequence[int],
+        object_resolutions: Sequence[int],
+        channels: int,
+        object_aabb: Tensor,
+        density_grid_resolution: int = 0,
+    ) -> None:
+        super().__init__()
+        self.contraction = SceneContraction(order=float("inf"))
+        self.scene = MultiPlaneEncoding(resolutions, channels)
+        self.object = MultiPlaneEncoding(object_resolutions, channels, padding_mode="zeros")
+        r = density_grid_resolution
+        self.density_grid = nn.Parameter(torch.zeros(1, 1, r, r, r)) if r > 0 else None
+        self.register_buffer("object_aabb", object_aabb.detach().clone().float())
+        self.out_dim = self.scene.out_dim + self.object.out_dim
+
+    def forward(self, positions: Tensor) -> Tuple[Tensor, Tensor]:
+        """Training-frame positions [..., 3] -> (features [P, out_dim], log-density offset [P, 1]), P = prod(...)."""
+        flat = positions.reshape(-1, 3)
+        features = self.scene(self.contraction(flat) / 2.0)
+        lo, hi = self.object_aabb
+        in_box = (flat - lo) / (hi - lo) * 2.0 - 1.0
+        if len(self.object.planes):
+            features = torch.cat([features, self.object(in_box)], dim=-1)
+        if self.density_grid is None:
+            return features, flat.new_zeros(len(flat), 1)
+        offset = F.grid_sample(
+            self.density_grid, in_box.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
+        )
+        return features, offset.view(-1, 1)
 
 
 class PlaneField(Field):
@@ -60,22 +98,27 @@ class PlaneField(Field):
 
     def __init__(
         self,
+        object_aabb: Tensor,
         resolutions: Sequence[int] = (64, 128, 256),
+        object_resolutions: Sequence[int] = (),
+        density_grid_resolution: int = 0,
         channels: int = 8,
         hidden_dim: int = 32,
         geo_feat_dim: int = 15,
         hidden_dim_color: int = 32,
+        direction_sh_levels: int = 4,
         average_init_density: float = 1.0,
     ) -> None:
         super().__init__()
-        self.contraction = SceneContraction(order=float("inf"))
-        self.encoding = MultiPlaneEncoding(resolutions, channels)
+        self.encoding = SceneAndObjectEncoding(
+            resolutions, object_resolutions, channels, object_aabb, density_grid_resolution
+        )
         self.geo_feat_dim = geo_feat_dim
         self.average_init_density = average_init_density
         self.mlp_base = nn.Sequential(
             nn.Linear(self.encoding.out_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1 + geo_feat_dim)
         )
-        self.direction_encoding = SHEncoding(levels=4, implementation="torch")
+        self.direction_encoding = SHEncoding(levels=direction_sh_levels, implementation="torch")
         self.mlp_head = nn.Sequential(
             nn.Linear(geo_feat_dim + self.direction_encoding.get_out_dim(), hidden_dim_color),
             nn.ReLU(),
@@ -84,8 +127,9 @@ class PlaneField(Field):
         )
 
     def get_density(self, ray_samples: RaySamples) -> Tuple[Tensor, Tensor]:
-        positions = _contract(ray_samples, self.contraction)
-        h = self.mlp_base(self.encoding(positions)).view(*ray_samples.frustums.shape, -1)
+        features, offset = self.encoding(ray_samples.frustums.get_positions())
+        h = self.mlp_base(features)
+        h = torch.cat([h[:, :1] + offset, h[:, 1:]], dim=-1).view(*ray_samples.frustums.shape, -1)
         density_before_activation, geo_features = torch.split(h, [1, self.geo_feat_dim], dim=-1)
         density = self.average_init_density * trunc_exp(density_before_activation)
         return density, geo_features
@@ -105,17 +149,24 @@ class PlaneDensityField(Field):
     """Density-only planes for nerfacto's proposal sampler."""
 
     def __init__(
-        self, resolutions: Sequence[int] = (64, 128), channels: int = 4, average_init_density: float = 1.0
+        self,
+        object_aabb: Tensor,
+        resolutions: Sequence[int] = (64, 128),
+        object_resolutions: Sequence[int] = (),
+        density_grid_resolution: int = 0,
+        channels: int = 4,
+        average_init_density: float = 1.0,
     ) -> None:
         super().__init__()
-        self.contraction = SceneContraction(order=float("inf"))
-        self.encoding = MultiPlaneEncoding(resolutions, channels)
+        self.encoding = SceneAndObjectEncoding(
+            resolutions, object_resolutions, channels, object_aabb, density_grid_resolution
+        )
         self.average_init_density = average_init_density
         self.decoder = nn.Linear(self.encoding.out_dim, 1)
 
     def get_density(self, ray_samples: RaySamples) -> Tuple[Tensor, None]:
-        positions = _contract(ray_samples, self.contraction)
-        raw = self.decoder(self.encoding(positions)).view(*ray_samples.frustums.shape, 1)
+        features, offset = self.encoding(ray_samples.frustums.get_positions())
+        raw = (self.decoder(features) + offset).view(*ray_samples.frustums.shape, 1)
         return self.average_init_density * trunc_exp(raw), None
 
     def get_outputs(self, ray_samples: RaySamples, density_embedding: Optional[Tensor] = None) -> dict:

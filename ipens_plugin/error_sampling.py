@@ -1,0 +1,109 @@
+"""Error-guided ray sampling: spend the CPU's few rays where the field is still wrong.
+
+On 2 CPU cores a 10-minute training draws about two rays per training pixel. Walls and
+floor converge in a fraction of that, while leaves and stems one to three pixels wide
+stay half transparent. A per-image map of recent photometric error over small tiles
+(the idea of Instant-NGP's error map) lets a share of every batch be drawn where the
+error is, so thin organs get many more rays; the rest stays uniform, so no pixel is
+forgotten and the map keeps learning where the error has gone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Type, Union
+
+import torch
+from nerfstudio.data.pixel_samplers import PixelSampler, PixelSamplerConfig
+from torch import Tensor
+
+
+class ErrorMap:
+    """Running photometric error per tile of `tile_px` x `tile_px` pixels of each training image."""
+
+    def __init__(self, num_images: int, height_px: int, width_px: int, tile_px: int = 4, momentum: float = 0.7) -> None:
+        self.tile_px = int(tile_px)
+        self.height_px, self.width_px = int(height_px), int(width_px)
+        self.tiles_hw = (-(-self.height_px // self.tile_px), -(-self.width_px // self.tile_px))
+        self.momentum = float(momentum)
+        self.errors = torch.ones(num_images, *self.tiles_hw)
+        """Start uniform and high, so every tile is visited before the map is trusted."""
+
+    def update(self, indices: Tensor, errors: Tensor) -> None:
+        """Blend per-ray errors [N] of pixels `indices` [N, 3] (image, y px, x px) into their tiles."""
+        image, ty, tx = indices[:, 0].long(), indices[:, 1].long() // self.tile_px, indices[:, 2].long() // self.tile_px
+        old = self.errors[image, ty, tx]
+        self.errors[image, ty, tx] = self.momentum * old + (1 - self.momentum) * errors.detach().float().cpu()
+
+    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tensor:
+        """[n, 3] pixel indices (image, y px, x px) drawn with probability proportional to tile error."""
+        flat = self.errors.reshape(-1).clamp_min(1e-8)
+        tile = torch.multinomial(flat, n, replacement=True, generator=generator)
+        th, tw = self.tiles_hw
+        image, rest = tile // (th * tw), tile % (th * tw)
+        jitter = torch.rand(n, 2, generator=generator)
+        y = (rest // tw * self.tile_px + (jitter[:, 0] * self.tile_px).long()).clamp_max(self.height_px - 1)
+        x = (rest % tw * self.tile_px + (jitter[:, 1] * self.tile_px).long()).clamp_max(self.width_px - 1)
+        return torch.stack([image, y, x], dim=-1)
+
+
+@dataclass
+class ErrorGuidedPixelSamplerConfig(PixelSamplerConfig):
+    """A pixel sampler that draws `error_fraction` of each batch from the error map, the rest uniformly."""
+
+    _target: Type = field(default_factory=lambda: ErrorGuidedPixelSampler)
+    error_fraction: float = 0.5
+    """Share of each batch drawn in proportion to recent error (0: nerfstudio's uniform sampler)."""
+    tile_px: int = 4
+    """Edge of an error-map tile, in pixels of the training images."""
+
+
+class ErrorGuidedPixelSampler(PixelSampler):
+    """nerfstudio's PixelSampler with part of each batch drawn from an ErrorMap.
+
+    The map is indexed like the image batch it samples from (nerfstudio's cached batch holds
+    the images in shuffled order, `image_idx` gives their camera indices); it is rebuilt
+    whenever that batch changes.
+    """
+
+    config: ErrorGuidedPixelSamplerConfig
+
+    def __init__(self, config: ErrorGuidedPixelSamplerConfig, **kwargs) -> None:
+        super().__init__(config, **kwargs)
+        self.error_map: Optional[ErrorMap] = None
+        self._image_idx: Optional[Tensor] = None
+        self._batch_position: Optional[Tensor] = None
+
+    def sample(self, image_batch: Dict) -> Dict:
+        image_idx = image_batch["image_idx"].cpu()
+        if self._image_idx is None or not torch.equal(image_idx, self._image_idx):
+            self._image_idx = image_idx
+            self._batch_position = torch.full((int(image_idx.max()) + 1,), -1, dtype=torch.long)
+            self._batch_position[image_idx] = torch.arange(len(image_idx))
+            self.error_map = None
+        return super().sample(image_batch)
+
+    def record_errors(self, camera_indices: Tensor, errors: Tensor) -> None:
+        """Per-ray errors [N] of a batch's `indices` [N, 3] (camera index, y px, x px) into the map."""
+        if self.error_map is None or self._batch_position is None:
+            return
+        local = camera_indices.detach().cpu().long().clone()
+        local[:, 0] = self._batch_position[local[:, 0]]
+        self.error_map.update(local, errors)
+
+    def sample_method(
+        self,
+        batch_size: int,
+        num_images: int,
+        image_height: int,
+        image_width: int,
+        mask: Optional[Tensor] = None,
+        device: Union[torch.device, str] = "cpu",
+    ) -> Tensor:
+        if mask is not None or self.config.error_fraction <= 0:
+            return super().sample_method(batch_size, num_images, image_height, image_width, mask, device)
+        if self.error_map is None:
+            self.error_map = ErrorMap(num_images, image_height, image_width, self.config.tile_px)
+        n_error = int(round(batch_size * self.config.error_fraction))
+        uniform = super().sample_method(batch_size - n_error, num_images, image_height, image_width, None, device)
+        return torch.cat([uniform, self.error_map.sample(n_error).to(device)])
