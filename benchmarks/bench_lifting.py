@@ -29,6 +29,7 @@ import torch
 from trained_scene import trained_pipeline
 from ipens_plugin.evaluate import load_truth
 from ipens_plugin.instance_export import collect_instance_points
+from ipens_plugin.lifting import rays_through_box
 from ipens_plugin.metrics import class_scores, instance_scores, transfer_labels
 from ipens_plugin.pipeline import IPENSPipeline
 from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts
@@ -82,6 +83,8 @@ def print_scores(title: str, per_class: Dict[str, Dict[str, float]], targets: Di
 
 
 def timed_lift(pipeline: IPENSPipeline, prompts: PromptSet, method: str) -> float:
+    """Seconds of lifting alone; the masks (from the cache) are attached for exactly these targets first."""
+    pipeline.datamanager.attach_masks(pipeline.segment(prompts), prompts.ids)
     pipeline.config.lifting = method
     start = time.perf_counter()
     pipeline.lift(prompts)
@@ -89,9 +92,10 @@ def timed_lift(pipeline: IPENSPipeline, prompts: PromptSet, method: str) -> floa
 
 
 def render_pass_seconds(pipeline: IPENSPipeline) -> float:
-    """One no-grad render pass (rgb, depth, ...) over exactly the rays lifting visits."""
+    """One no-grad render pass (rgb, depth, ...) over exactly the rays lifting visits (those through the grid)."""
     cameras = pipeline.datamanager.train_dataset.cameras.to(pipeline.device)
     chunk = pipeline.config.lifting_chunk_rays
+    aabb = pipeline.grid_aabb().to(pipeline.device)
     pipeline.model.eval()
     start = time.perf_counter()
     with torch.no_grad():
@@ -99,8 +103,9 @@ def render_pass_seconds(pipeline: IPENSPipeline) -> float:
             if (pipeline.datamanager.camera_labels(index) < 0).all():
                 continue
             bundle = cameras.generate_rays(camera_indices=index, keep_shape=False)
+            bundle = bundle[torch.nonzero(rays_through_box(bundle.origins, bundle.directions, aabb))[:, 0]]
             for first in range(0, len(bundle), chunk):
-                pipeline.model.get_outputs(bundle[first : first + chunk])
+                pipeline.model.get_outputs(pipeline.model.collider(bundle[first : first + chunk]))
     return time.perf_counter() - start
 
 

@@ -82,11 +82,16 @@ def surface_accuracy(pipeline, data: Path, tolerance_cm: float = 0.5) -> Tuple[f
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--config", type=Path, default=None,
+                        help="evaluate this earlier training of the scene (its config.yml) instead of training anew")
     args = parser.parse_args()
     data = scene("rice", seed=0, frames=48, width=320, height=240)
     print(f"scene: {data} (48 frames, 240x320)")
 
-    config_path, wall = train_field(data, args.steps)
+    if args.config is None:
+        config_path, wall = train_field(data, args.steps)
+    else:
+        config_path, wall = args.config, float("nan")
     _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
     with torch.no_grad():
         metrics = pipeline.get_average_eval_image_metrics()
@@ -97,11 +102,14 @@ def main() -> None:
     shrunk = rays_per_second(data, steps=10, **SHRUNK_NERFACTO)
     lite_steady = rays_per_second(data, steps=60)
 
-    print(f"ipens-lite: {args.steps} steps in {wall:.0f} s wall (target <= 600 s incl. setup)")
+    if args.config is None:
+        print(f"ipens-lite: {args.steps} steps in {wall:.0f} s wall (target <= 600 s incl. setup)")
+    else:
+        print(f"ipens-lite: evaluated {args.config} (trained earlier; its wall time is in that run's log)")
     print(f"held-out PSNR: {metrics['psnr']:.2f} dB (target >= 24), SSIM {metrics['ssim']:.3f}")
     print(f"exported points within 0.5 cm of the true surface: {100 * fraction:.1f} % of {n_points} (target >= 80 %); "
           f"of those nearest a plant organ: {100 * organ_fraction:.1f} %")
-    print(f"training rays/s: ipens-lite {lite_steady:.0f} steady ({lite_rays:.0f} over the whole run incl. setup)")
+    print(f"training rays/s: ipens-lite {lite_steady:.0f} steady ({lite_rays:.0f} over the whole training incl. setup)")
     print(f"                 stock nerfacto (torch) {stock:.0f}  -> ratio {lite_steady / stock:.1f}x")
     print(f"                 shrunk nerfacto (8 lv, 2^15, 32 hidden) {shrunk:.0f}  -> ratio {lite_steady / shrunk:.1f}x")
 

@@ -60,6 +60,8 @@ class IPENSDataManager(VanillaDataManager):
     def setup_train(self) -> None:
         super().setup_train()
         self.train_masks: Optional[Tensor] = None
+        self.mask_target_ids: List[int] = []
+        """Target ids of the attached masks' channels 1..N."""
         self._last_train_batch: Optional[Dict] = None
         cameras = self.train_dataset.cameras
         self.train_dataset.metadata[OBJECT_AABB_KEY] = common_view_box(
@@ -92,6 +94,7 @@ class IPENSDataManager(VanillaDataManager):
             else:
                 maps.append(np.full(size_hw, NO_INFORMATION, dtype=np.int16))
         self.train_masks = torch.from_numpy(np.stack(maps)).to(self.device)
+        self.mask_target_ids = [int(t) for t in target_ids]
 
     def camera_labels(self, image_index: int) -> Tensor:
         """[H, W] channel map of training image `image_index` (all -1 before masks are attached)."""

@@ -44,6 +44,18 @@ class RayChunk:
     """[R] long: 1..N target channel, 0 none, -1 no information."""
 
 
+def rays_through_box(origins: Tensor, directions: Tensor, aabb: Tensor) -> Tensor:
+    """[R] bool: whether each ray (origin [R, 3], direction [R, 3], t >= 0) passes through box `aabb` [2, 3].
+
+    A ray that misses the grid's box adds nothing to any voxel, so lifting skips its density pass.
+    """
+    safe = torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
+    t0, t1 = (aabb[0] - origins) / safe, (aabb[1] - origins) / safe
+    t_near = torch.minimum(t0, t1).amax(dim=-1)
+    t_far = torch.maximum(t0, t1).amin(dim=-1)
+    return t_far >= t_near.clamp_min(0.0)
+
+
 class VoteAccumulator:
     """One-pass linear lifting of many targets at once."""
 

@@ -23,7 +23,7 @@ from ipens_plugin.coordinates import dataset_to_training_points
 from ipens_plugin.datamanager import IPENSDataManagerConfig
 from ipens_plugin.dataset import load_dataset_frames
 from ipens_plugin.field_views import FieldViews
-from ipens_plugin.lifting import RayChunk, VoteAccumulator, lift_sgd
+from ipens_plugin.lifting import RayChunk, VoteAccumulator, lift_sgd, rays_through_box
 from ipens_plugin.mask_cache import MaskCache, mask_cache_key_parts
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.prompts import PromptSet, load_prompts
@@ -221,8 +221,9 @@ class IPENSPipeline(VanillaPipeline):
         )
         return torch.stack([moved.min(dim=0).values, moved.max(dim=0).values]).float()
 
-    def ray_chunks(self, progress: Optional[ProgressFn] = None):
-        """RayChunks of every training image: the field's samples and weights with each ray's 2D label."""
+    def ray_chunks(self, aabb: torch.Tensor, progress: Optional[ProgressFn] = None):
+        """RayChunks of every training image's rays through the grid's box `aabb`: the field's samples and
+        weights with each ray's 2D label (rays that miss the box cannot vote)."""
         cameras = self.datamanager.train_dataset.cameras.to(self.device)
         chunk = self.config.lifting_chunk_rays
         n_images = len(cameras)
@@ -232,25 +233,32 @@ class IPENSPipeline(VanillaPipeline):
             if (labels < 0).all():
                 continue
             bundle = cameras.generate_rays(camera_indices=image_index, keep_shape=False)
-            for start in range(0, len(bundle), chunk):
-                positions, weights = self.model.sample_weights(bundle[start : start + chunk])
-                yield RayChunk(positions=positions, weights=weights, labels=labels[start : start + chunk])
+            through = torch.nonzero(rays_through_box(bundle.origins, bundle.directions, aabb))[:, 0]
+            for start in range(0, len(through), chunk):
+                rays = through[start : start + chunk]
+                positions, weights = self.model.sample_weights(bundle[rays])
+                yield RayChunk(positions=positions, weights=weights, labels=labels[rays])
             if progress:
                 progress("lifting", (image_index + 1) / n_images)
 
     def lift(self, prompts: PromptSet, progress: Optional[ProgressFn] = None) -> None:
         """Lift the attached masks of every target into the model's N-channel grid."""
+        if self.datamanager.mask_target_ids != list(prompts.ids):
+            raise ValueError(
+                f"IPENS: the attached masks are of targets {self.datamanager.mask_target_ids}, not of the prompts' "
+                f"{list(prompts.ids)}; segment_and_lift attaches the right ones"
+            )
         aabb = self.grid_aabb().to(self.device)
         resolution = self.config.model.mask_grid_resolution
         n_targets = len(prompts.targets)
         start = time.perf_counter()
         if self.config.lifting == "sgd":
             scores = lift_sgd(
-                self.ray_chunks(progress), n_targets, resolution, aabb, self.config.lifting_lambda, self.config.lifting_lr
+                self.ray_chunks(aabb, progress), n_targets, resolution, aabb, self.config.lifting_lambda, self.config.lifting_lr
             )
         else:
             accumulator = VoteAccumulator(n_targets, resolution, aabb)
-            for chunk in self.ray_chunks(progress):
+            for chunk in self.ray_chunks(aabb, progress):
                 accumulator.add(chunk)
             scores = accumulator.scores(self.config.lifting_lambda)
         self.model.mask_grid.set_scores(scores, aabb, prompts.ids, [t.label for t in prompts.targets])

@@ -3,7 +3,15 @@
 import numpy as np
 import torch
 
-from ipens_plugin.lifting import RayChunk, VoteAccumulator, assign_instances, lift_sgd, projection_loss, render_masks
+from ipens_plugin.lifting import (
+    RayChunk,
+    VoteAccumulator,
+    assign_instances,
+    lift_sgd,
+    projection_loss,
+    rays_through_box,
+    render_masks,
+)
 from ipens_plugin.mask_grid import MaskGrid, query_grid, trilinear_corners
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -128,3 +136,14 @@ def test_mask_grid_state_round_trip_resizes():
     fresh.load_state_dict(grid.state_dict())
     assert fresh.target_ids == [4, 7, 9] and fresh.labels == ["leaf", "stem", "grain"]
     assert torch.equal(fresh.scores, grid.scores) and fresh.resolution == 8
+
+
+def test_rays_that_miss_the_box_are_found():
+    origins = torch.tensor([[-3.0, 0.0, 0.0], [-3.0, 0.0, 0.0], [-3.0, 2.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    directions = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    # through; parallel beside it; parallel above it; starting inside; pointing away from it
+    assert rays_through_box(origins, directions, AABB).tolist() == [True, False, False, True, False]
+    # a ray that misses the box adds nothing: its trilinear weights are all 0
+    t = torch.linspace(0, 6, 50)[:, None]
+    _, weights = trilinear_corners(origins[2] + t * directions[2], AABB, 8)
+    assert torch.all(weights == 0)
