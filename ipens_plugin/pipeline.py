@@ -67,8 +67,10 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     """Side in pixels of residual handling's square kernel; default the paper's 5 px per 720 px of image height."""
     lifting: Literal["linear", "sgd"] = "linear"
     """linear: one pass of votes (fast, default); sgd: the paper's SGD on L_proj."""
-    lifting_lambda: float = 1.0
-    """lambda of L_proj: weight of the penalty for mask outside the 2D mask."""
+    lifting_lambda: float = 0.15
+    """lambda of L_proj: weight of the penalty for mask outside the 2D mask. A voxel joins target i when more
+    than lambda / (1 + lambda) of its weighted views say i: 0.15 (13 %) keeps thin organs that a
+    partly transparent field also shows in views of what lies behind them (docs/how-it-works.md)."""
     lifting_lr: float = 0.1
     """SGD learning rate (only for `--pipeline.lifting sgd`)."""
     lifting_chunk_rays: int = 1 << 14

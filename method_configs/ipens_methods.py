@@ -109,7 +109,7 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
                 proposal_weights_anneal_max_num_iters=500,
                 eval_num_rays_per_chunk=1 << 13,
                 average_init_density=0.01,
-                mask_grid_resolution=96,
+                mask_grid_resolution=128,
                 camera_optimizer=CameraOptimizerConfig(mode="off"),
             ),
         ),
