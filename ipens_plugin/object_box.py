@@ -8,8 +8,11 @@ field's fine feature planes, so their resolution is spent on the plant, not the 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
+
+from ipens_plugin.prompt_geometry import project_points
 
 
 def common_view_box(
@@ -27,21 +30,21 @@ def common_view_box(
     box is grown by one lattice cell and clipped to `search_aabb`; when no point qualifies
     (cameras that do not share a view), `search_aabb` itself is returned.
     """
-    search_aabb = search_aabb.double()
-    steps = [torch.linspace(float(search_aabb[0, a]), float(search_aabb[1, a]), samples_per_side) for a in range(3)]
-    points = torch.stack(torch.meshgrid(*steps, indexing="ij"), dim=-1).reshape(-1, 3).double()
-    seen = torch.zeros(len(points), dtype=torch.int32)
-    for c2w, (fx, fy, cx, cy), (width, height) in zip(c2w_opengl.double(), intrinsics_fxfycxcy.double(), sizes_wh):
-        local = (points - c2w[:, 3]) @ c2w[:, :3]
-        depth = -local[:, 2]
-        u = fx * local[:, 0] / depth.clamp_min(1e-9) + cx
-        v = -fy * local[:, 1] / depth.clamp_min(1e-9) + cy
-        seen += ((depth > 0) & (u >= 0) & (u < float(width)) & (v >= 0) & (v < float(height))).int()
+    search = search_aabb.detach().cpu().double().numpy()
+    steps = [np.linspace(search[0, a], search[1, a], samples_per_side) for a in range(3)]
+    points = np.stack(np.meshgrid(*steps, indexing="ij"), axis=-1).reshape(-1, 3)
+    seen = np.zeros(len(points), dtype=np.int32)
+    for c2w, intrinsics, (width, height) in zip(
+        c2w_opengl.detach().cpu().double().numpy(), intrinsics_fxfycxcy.detach().cpu().double().numpy(), sizes_wh.tolist()
+    ):
+        pixels, depth = project_points(points, c2w, intrinsics)
+        x, y = pixels[:, 0], pixels[:, 1]
+        seen += (depth > 0) & (x >= 0) & (x < width) & (y >= 0) & (y < height)
     keep = seen >= min_fraction * len(c2w_opengl)
     if not keep.any():
         return search_aabb.float()
-    cell = (search_aabb[1] - search_aabb[0]) / (samples_per_side - 1)
+    cell = (search[1] - search[0]) / (samples_per_side - 1)
     kept = points[keep]
-    lo = torch.maximum(kept.min(dim=0).values - cell, search_aabb[0])
-    hi = torch.minimum(kept.max(dim=0).values + cell, search_aabb[1])
-    return torch.stack([lo, hi]).float()
+    lo = np.maximum(kept.min(axis=0) - cell, search[0])
+    hi = np.minimum(kept.max(axis=0) + cell, search[1])
+    return torch.from_numpy(np.stack([lo, hi])).float()
