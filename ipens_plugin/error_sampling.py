@@ -63,7 +63,8 @@ class ErrorGuidedPixelSampler(PixelSampler):
 
     The map is indexed like the image batch it samples from (nerfstudio's cached batch holds
     the images in shuffled order, `image_idx` gives their camera indices); it is rebuilt
-    whenever that batch changes.
+    whenever that batch changes. Images of different sizes come as a list, sampled one image
+    at a time by nerfstudio; they get no map and are sampled uniformly.
     """
 
     config: ErrorGuidedPixelSamplerConfig
@@ -80,7 +81,12 @@ class ErrorGuidedPixelSampler(PixelSampler):
             self._image_idx = image_idx
             self._batch_position = torch.full((int(image_idx.max()) + 1,), -1, dtype=torch.long)
             self._batch_position[image_idx] = torch.arange(len(image_idx))
-            self.error_map = None
+            images = image_batch["image"]
+            self.error_map = (
+                ErrorMap(images.shape[0], images.shape[1], images.shape[2], self.config.tile_px)
+                if isinstance(images, Tensor)
+                else None
+            )
         return super().sample(image_batch)
 
     def record_errors(self, camera_indices: Tensor, errors: Tensor) -> None:
@@ -100,10 +106,8 @@ class ErrorGuidedPixelSampler(PixelSampler):
         mask: Optional[Tensor] = None,
         device: Union[torch.device, str] = "cpu",
     ) -> Tensor:
-        if mask is not None or self.config.error_fraction <= 0:
+        if mask is not None or self.error_map is None or self.config.error_fraction <= 0:
             return super().sample_method(batch_size, num_images, image_height, image_width, mask, device)
-        if self.error_map is None:
-            self.error_map = ErrorMap(num_images, image_height, image_width, self.config.tile_px)
         n_error = int(round(batch_size * self.config.error_fraction))
         uniform = super().sample_method(batch_size - n_error, num_images, image_height, image_width, None, device)
         return torch.cat([uniform, self.error_map.sample(n_error).to(device)])

@@ -56,3 +56,13 @@ def test_half_the_batch_stays_uniform():
     in_tile = (drawn[:, 0] == 0) & (drawn[:, 1] < 4) & (drawn[:, 2] < 4)
     assert 0.45 < in_tile.float().mean() < 0.6
     assert (drawn[:, 0] == 1).float().mean() > 0.15
+
+
+def test_images_of_different_sizes_are_sampled_uniformly():
+    sampler = ErrorGuidedPixelSamplerConfig(error_fraction=1.0).setup(num_rays_per_batch=400)
+    batch = {"image": [torch.zeros(16, 24, 3), torch.zeros(8, 10, 3)], "image_idx": torch.tensor([1, 0])}
+    drawn = sampler.sample(batch)["indices"]
+    assert sampler.error_map is None
+    small = drawn[drawn[:, 0] == 0]
+    assert len(small) > 0 and small[:, 1].max() < 8 and small[:, 2].max() < 10
+    sampler.record_errors(drawn, torch.ones(len(drawn)))  # nothing to record into, and no error
