@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Iterable, Tuple
 
 import torch
+from nerfstudio.utils.math import intersect_aabb
 from torch import Tensor
 
 from ipens_plugin.mask_grid import query_grid, trilinear_corners
@@ -49,11 +50,8 @@ def rays_through_box(origins: Tensor, directions: Tensor, aabb: Tensor) -> Tenso
 
     A ray that misses the grid's box adds nothing to any voxel, so lifting skips its density pass.
     """
-    safe = torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
-    t0, t1 = (aabb[0] - origins) / safe, (aabb[1] - origins) / safe
-    t_near = torch.minimum(t0, t1).amax(dim=-1)
-    t_far = torch.maximum(t0, t1).amin(dim=-1)
-    return t_far >= t_near.clamp_min(0.0)
+    t_min, _ = intersect_aabb(origins, directions, aabb.reshape(-1), invalid_value=float("inf"))
+    return torch.isfinite(t_min)
 
 
 class VoteAccumulator:
