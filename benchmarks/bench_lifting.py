@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from trained_scene import trained_pipeline
+from ipens_plugin.depth_refinement import DepthRefinement
 from ipens_plugin.evaluate import load_truth
 from ipens_plugin.instance_export import collect_instance_points
 from ipens_plugin.lifting import rays_through_box
@@ -61,10 +62,11 @@ def prompts_for_all_instances(data: Path, classes: Dict[int, str]) -> PromptSet:
     return PromptSet(targets=tuple(targets))
 
 
-def scores_3d(pipeline: IPENSPipeline, data: Path) -> Dict[str, Dict[str, float]]:
+def scores_3d(pipeline: IPENSPipeline, data: Path, refine_depth: bool = True) -> Dict[str, Dict[str, float]]:
+    """Per-class scores of the export (depth refinement on, as `ns-export ipens-instances` does by default)."""
     truth_points, truth_instance, classes, _, _ = load_truth(data)
-    views = pipeline.views
-    exported = collect_instance_points(views, pipeline.model.mask_grid, range(len(views)), stride=2)
+    refinement = DepthRefinement.in_cm(per_cm=1.0) if refine_depth else None
+    exported = collect_instance_points(pipeline.views, pipeline.model.mask_grid, stride=2, refinement=refinement)
     truth_at_points = transfer_labels(exported.points, truth_points, truth_instance, tol=0.5)
     ids = sorted(set(pipeline.model.mask_grid.target_ids))
     return class_scores(instance_scores(exported.instance, truth_at_points, ids), classes)
@@ -113,19 +115,8 @@ def subset(prompts: PromptSet, n: int) -> PromptSet:
     return PromptSet(targets=prompts.targets[:n])
 
 
-def run_species(species: str, steps: int, skip_weightfree: bool) -> None:
-    size = dict(width=320, height=240)
-    pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
-    _, _, classes, _, _ = load_truth(data)
-    print(f"\n{species}: {data.name}")
-
-    everything = prompts_for_all_instances(data, classes)
-    pipeline.config.segmenter = "masks"
-    pipeline.config.masks_dir = data / "gt" / "masks"
-    pipeline.segment_and_lift(everything)
-    print_scores("masks segmenter fed ground-truth masks", scores_3d(pipeline, data),
-                 {"leaf": 0.85, "stem": 0.85, "panicle": 0.85, "grain": 0.60})
-
+def print_timings(pipeline: IPENSPipeline, everything: PromptSet) -> None:
+    """The speed targets, all measured in this one process on the same scene."""
     linear_all = timed_lift(pipeline, everything, "linear")
     sgd_all = timed_lift(pipeline, everything, "sgd")
     n_many = min(16, len(everything.targets))
@@ -137,6 +128,25 @@ def run_species(species: str, steps: int, skip_weightfree: bool) -> None:
     print(f"  1 target {one:.1f} s, {n_many} targets {many:.1f} s -> {many / one:.2f}x (target <= 1.5x)")
     print(f"  no-grad render pass over the same rays {floor:.1f} s; lifting / render = {linear_all / floor:.2f} "
           f"(target <= 2)")
+
+
+def run_species(species: str, steps: int, skip_weightfree: bool, skip_timing: bool) -> None:
+    size = dict(width=320, height=240)
+    pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
+    _, _, classes, _, _ = load_truth(data)
+    print(f"\n{species}: {data.name}")
+
+    everything = prompts_for_all_instances(data, classes)
+    pipeline.config.segmenter = "masks"
+    pipeline.config.masks_dir = data / "gt" / "masks"
+    pipeline.segment_and_lift(everything)
+    goals = {"leaf": 0.85, "stem": 0.85, "panicle": 0.85, "grain": 0.60}
+    print_scores("masks segmenter fed ground-truth masks, export without depth refinement",
+                 scores_3d(pipeline, data, refine_depth=False), goals)
+    print_scores("masks segmenter fed ground-truth masks", scores_3d(pipeline, data), goals)
+
+    if not skip_timing:
+        print_timings(pipeline, everything)
 
     if skip_weightfree:
         return
@@ -160,9 +170,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--species", nargs="+", default=["rice", "wheat"])
     parser.add_argument("--skip-weightfree", action="store_true")
+    parser.add_argument("--skip-timing", action="store_true", help="accuracy only (the timings do not depend on it)")
     args = parser.parse_args()
     for species in args.species:
-        run_species(species, args.steps, args.skip_weightfree)
+        run_species(species, args.steps, args.skip_weightfree, args.skip_timing)
 
 
 if __name__ == "__main__":

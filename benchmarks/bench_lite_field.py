@@ -1,7 +1,8 @@
 """ipens-lite on the generated rice scene: held-out PSNR, training time, rays/s, point accuracy.
 
 Targets (issue 2): held-out PSNR >= 24 dB within 10 minutes of wall time on 2 cores;
->= 80 % of exported points within 0.5 cm of the true surface. In the same run, stock
+>= 80 % of exported points within 0.5 cm of the true surface (printed before and after the
+export's depth refinement). In the same run, stock
 nerfacto's torch implementation is timed over the same rays per step, and the ratio of
 rays/s is printed (plus the shrunk nerfacto baseline: 8 levels, 2^15 table, 32 hidden).
 
@@ -13,14 +14,15 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from typing import Tuple
+from typing import Dict, Tuple
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
 from trained_scene import scene, train_field
-from ipens_plugin.coordinates import training_to_dataset_points
+from ipens_plugin.depth_refinement import DepthRefinement
+from ipens_plugin.instance_export import collect_surface_points, refine_surface_points
 from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
 from ipens_plugin.synth.generate import read_surface_ply
 from nerfstudio.engine.optimizers import Optimizers
@@ -57,26 +59,24 @@ def rays_per_second(data: Path, steps: int, warmup: int = 3, **model_overrides) 
     return steps * config.pipeline.datamanager.train_num_rays_per_batch / (time.perf_counter() - start)
 
 
-def surface_accuracy(pipeline, data: Path, tolerance_cm: float = 0.5) -> Tuple[float, float, int]:
-    """Of the points an export keeps (opaque pixels inside the mask grid's box, the plant's box by
-    default): the fraction within tolerance of the true surface (plant, pot, soil), the same
-    fraction over points whose nearest true sample is a plant organ, and the number of points."""
+def surface_accuracy(pipeline, data: Path, tolerance_cm: float = 0.5) -> Dict[str, Tuple[float, float, int]]:
+    """Of the points the export keeps (opaque pixels inside the plant's box, every 2nd pixel of
+    every frame, not deduplicated), before and after its depth refinement: the fraction within
+    tolerance of the true surface (plant, pot, soil), the same fraction over points whose
+    nearest true sample is a plant organ, and the number of points."""
     truth, _, truth_instance = read_surface_ply(data / "gt" / "surface.ply")
     tree = cKDTree(truth)
     views = pipeline.views
-    box = training_to_dataset_points(pipeline.grid_aabb().double(), views.transform_3x4, views.scale).numpy()
-    lo, hi = box.min(axis=0), box.max(axis=0)
-    distances, organ = [], []
-    for index in range(len(views)):
-        surface = views.render(index, stride=2)
-        points = surface.points_dataset[surface.accumulation >= 0.9]
-        points = points[((points >= lo) & (points <= hi)).all(axis=1)]
-        d, nearest = tree.query(points)
-        distances.append(d)
-        organ.append(truth_instance[nearest] > 0)
-    distances, organ = np.concatenate(distances), np.concatenate(organ)
-    within = distances <= tolerance_cm
-    return float(within.mean()), float(within[organ].mean()), len(distances)
+    rendered = collect_surface_points(views, pipeline.grid_aabb(), stride=2)
+    start = time.perf_counter()
+    refined = refine_surface_points(views, rendered, DepthRefinement.in_cm(per_cm=1.0))
+    print(f"depth refinement of {sum(len(p) for p in rendered.points)} points: {time.perf_counter() - start:.1f} s")
+    out = {}
+    for name, surface in (("rendered", rendered), ("refined", refined)):
+        distances, nearest = tree.query(np.concatenate(surface.points))
+        within, organ = distances <= tolerance_cm, truth_instance[nearest] > 0
+        out[name] = (float(within.mean()), float(within[organ].mean()), len(distances))
+    return out
 
 
 def main() -> None:
@@ -96,7 +96,7 @@ def main() -> None:
     with torch.no_grad():
         metrics = pipeline.get_average_eval_image_metrics()
     lite_rays = args.steps * 2048 / wall
-    fraction, organ_fraction, n_points = surface_accuracy(pipeline, data)
+    accuracy = surface_accuracy(pipeline, data)
 
     stock = rays_per_second(data, steps=5, **STOCK_NERFACTO)
     shrunk = rays_per_second(data, steps=10, **SHRUNK_NERFACTO)
@@ -107,8 +107,10 @@ def main() -> None:
     else:
         print(f"ipens-lite: evaluated {args.config} (trained earlier; its wall time is in that run's log)")
     print(f"held-out PSNR: {metrics['psnr']:.2f} dB (target >= 24), SSIM {metrics['ssim']:.3f}")
-    print(f"exported points within 0.5 cm of the true surface: {100 * fraction:.1f} % of {n_points} (target >= 80 %); "
-          f"of those nearest a plant organ: {100 * organ_fraction:.1f} %")
+    for name, (fraction, organ_fraction, n_points) in accuracy.items():
+        print(f"{name} points within 0.5 cm of the true surface: {100 * fraction:.1f} % of {n_points}"
+              f"{' (the export; target >= 80 %)' if name == 'refined' else ''}; "
+              f"of those nearest a plant organ: {100 * organ_fraction:.1f} %")
     print(f"training rays/s: ipens-lite {lite_steady:.0f} steady ({lite_rays:.0f} over the whole training incl. setup)")
     print(f"                 stock nerfacto (torch) {stock:.0f}  -> ratio {lite_steady / stock:.1f}x")
     print(f"                 shrunk nerfacto (8 lv, 2^15, 32 hidden) {shrunk:.0f}  -> ratio {lite_steady / shrunk:.1f}x")

@@ -172,7 +172,8 @@ def oracle_surfaces(species: str, seed: int, frames: int, width: int, height: in
         t = hits["t_hit"].astype(np.float64)
         ok = np.isfinite(t)
         points = np.where(ok[:, None], c2w[:3, 3] + dirs * np.where(ok, t, 0.0)[:, None], np.nan).reshape(height, width, 3)
-        out.append(FrameSurface(points.astype(np.float32), np.zeros((height, width, 3), np.uint8),
+        z_depth = np.where(ok, t * (dirs @ -c2w[:3, 2]), np.inf).reshape(height, width)
+        out.append(FrameSurface(points.astype(np.float32), z_depth.astype(np.float32), np.zeros((height, width, 3), np.uint8),
                                 ok.reshape(height, width).astype(np.float32), None, 1))
     return out
 

@@ -13,6 +13,7 @@ from typing import Optional, Tuple
 from nerfstudio.utils.eval_utils import eval_setup
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from ipens_plugin.depth_refinement import REFINE_SEARCH_CM, REFINE_STEP_CM, REFINE_VIEWS, DepthRefinement
 from ipens_plugin.instance_export import InstancePoints, collect_instance_points
 from ipens_plugin.pipeline import IPENSPipeline
 from ipens_plugin.plyio import write_instances
@@ -37,23 +38,37 @@ class IPENSExporter:
     """A point belongs to the best-scoring target only if that score exceeds this."""
     overwrite: bool = False
     """Replace an existing non-empty output folder."""
+    refine_depth: bool = True
+    """Slide each point along its ray to where the photos of neighbouring frames agree (docs/how-it-works.md)."""
+    refine_search_cm: float = REFINE_SEARCH_CM
+    """How far in front of and behind the rendered depth to search, in cm."""
+    refine_step_cm: float = REFINE_STEP_CM
+    """Spacing of the searched depths, in cm."""
+    refine_views: int = REFINE_VIEWS
+    """Neighbouring frames (within 60 degrees of viewing direction) each point is compared with."""
+
+    def collect(self, pipeline: IPENSPipeline) -> InstancePoints:
+        """The labelled points of a lifted pipeline, with this exporter's settings."""
+        per_cm, _ = units_per_cm(pipeline.views.frames.units)
+        refinement = (
+            DepthRefinement.in_cm(per_cm, self.refine_search_cm, self.refine_step_cm, self.refine_views)
+            if self.refine_depth else None
+        )
+        return collect_instance_points(
+            pipeline.views,
+            pipeline.model.mask_grid,
+            stride=self.stride,
+            min_opacity=self.min_opacity,
+            score_threshold=self.score_threshold,
+            dedupe_voxel=0.05 * per_cm,
+            refinement=refinement,
+        )
 
     def load(self) -> Tuple[IPENSPipeline, InstancePoints]:
         _, pipeline, _, _ = eval_setup(self.load_config, test_mode="test")
         if not isinstance(pipeline, IPENSPipeline):
             raise SystemExit(f"ns-export: {self.load_config} is not an IPENS run (ns-train ipens / ipens-lite)")
-        units = pipeline.views.frames.units
-        per_cm, _ = units_per_cm(units)
-        instances = collect_instance_points(
-            pipeline.views,
-            pipeline.model.mask_grid,
-            range(len(pipeline.views)),
-            stride=self.stride,
-            min_opacity=self.min_opacity,
-            score_threshold=self.score_threshold,
-            dedupe_voxel=0.05 * per_cm,
-        )
-        return pipeline, instances
+        return pipeline, self.collect(pipeline)
 
     def write_instances(self, pipeline: IPENSPipeline, instances: InstancePoints, out_dir: Path) -> Path:
         grid = pipeline.model.mask_grid

@@ -8,16 +8,23 @@ training frame once here; surface points come back in the dataset frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import numpy as np
 import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
 
-from ipens_plugin.coordinates import dataset_to_training_poses, training_to_dataset_points
+from ipens_plugin.coordinates import dataset_to_training_points, dataset_to_training_poses, training_to_dataset_points
 from ipens_plugin.dataset import DatasetFrames, load_dataset_frames
+from ipens_plugin.depth_refinement import DepthRefinement, refine_frames
+from ipens_plugin.prompt_geometry import project_points
+from ipens_plugin.segmenters.frames import DatasetFrameSource
+
+
+OCCLUDER_OPACITY = 0.5
+"""A pixel at least this opaque hides what lies behind its rendered depth (for depth refinement)."""
 
 
 @dataclass
@@ -26,6 +33,8 @@ class FrameSurface:
 
     points_dataset: np.ndarray
     """[H, W, 3] float32 median-depth surface point of each pixel, dataset frame and units."""
+    z_depth: np.ndarray
+    """[H, W] float32 depth of that point along the camera's viewing axis, dataset units."""
     rgb: np.ndarray
     """[H, W, 3] uint8 rendered colour."""
     accumulation: np.ndarray
@@ -33,6 +42,11 @@ class FrameSurface:
     masks: Optional[np.ndarray]
     """[H, W, N] float32 rendered mask score of each target, or None before lifting."""
     stride: int
+
+    def occluder_z_depth(self) -> np.ndarray:
+        """[H, W] z-depth where the render is opaque enough to hide what lies behind it, inf elsewhere."""
+        solid = (self.accumulation >= OCCLUDER_OPACITY) & np.isfinite(self.z_depth)
+        return np.where(solid, self.z_depth, np.inf).astype(np.float32)
 
 
 class FieldViews:
@@ -77,10 +91,54 @@ class FieldViews:
         points_training = bundle.origins + bundle.directions * depth
         points = training_to_dataset_points(points_training.double().cpu(), self.transform_3x4, self.scale)
         masks = outputs.get("ipens_masks")
+        points_dataset = points.float().numpy()
+        _, z_depth = project_points(points_dataset, self.frames.c2w[frame_index], self.frames.intrinsics[frame_index])
         return FrameSurface(
-            points_dataset=points.float().numpy(),
+            points_dataset=points_dataset,
+            z_depth=z_depth.reshape(points_dataset.shape[:2]).astype(np.float32),
             rgb=(outputs["rgb"].clamp(0, 1) * 255).round().byte().cpu().numpy(),
             accumulation=outputs["accumulation"][..., 0].float().cpu().numpy(),
             masks=None if masks is None else masks.float().cpu().numpy(),
             stride=stride,
         )
+
+    def refine_points(
+        self, points_per_frame: List[np.ndarray], occluder_z_depth: List[np.ndarray], stride: int,
+        refinement: DepthRefinement,
+    ) -> List[np.ndarray]:
+        """Every frame's surface points (dataset frame) slid along their rays to where the photos agree.
+
+        `occluder_z_depth` are the frames' `FrameSurface.occluder_z_depth` at `stride`.
+        """
+        photos = DatasetFrameSource(self.frames, cache_size=refinement.neighbour_count + 2)
+        return refine_frames(
+            points_per_frame, self.frames.c2w, self.frames.intrinsics, photos.image, occluder_z_depth, stride,
+            search=refinement.search, step=refinement.step,
+            neighbour_count=refinement.neighbour_count, max_angle_deg=refinement.max_angle_deg,
+        )
+
+    def in_box(self, points_dataset: np.ndarray, aabb_training: torch.Tensor) -> np.ndarray:
+        """[...] bool: which dataset-frame points [..., 3] lie inside the training-frame box [2, 3]."""
+        training = dataset_to_training_points(torch.from_numpy(np.asarray(points_dataset, np.float64)), self.transform_3x4, self.scale)
+        aabb = aabb_training.detach().cpu().double()
+        return ((training >= aabb[0]) & (training <= aabb[1])).all(dim=-1).numpy()
+
+    def refine_surfaces(
+        self, surfaces: List[FrameSurface], aabb_training: torch.Tensor, min_opacity: float, refinement: DepthRefinement
+    ) -> List[FrameSurface]:
+        """`surfaces` (one per frame, in order) with their opaque points inside the box refined along their rays."""
+        chosen = [
+            (s.accumulation >= min_opacity) & np.isfinite(s.points_dataset).all(axis=-1) & self.in_box(s.points_dataset, aabb_training)
+            for s in surfaces
+        ]
+        refined = self.refine_points(
+            [s.points_dataset[m].astype(np.float64) for s, m in zip(surfaces, chosen)],
+            [s.occluder_z_depth() for s in surfaces], surfaces[0].stride, refinement,
+        )
+        out = []
+        for index, (surface, mask, points) in enumerate(zip(surfaces, chosen, refined)):
+            points_dataset, z_depth = surface.points_dataset.copy(), surface.z_depth.copy()
+            points_dataset[mask] = points
+            z_depth[mask] = project_points(points, self.frames.c2w[index], self.frames.intrinsics[index])[1]
+            out.append(replace(surface, points_dataset=points_dataset, z_depth=z_depth))
+        return out

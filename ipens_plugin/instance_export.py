@@ -1,25 +1,42 @@
 """Per-instance points from the trained model: every opaque pixel's surface point, labelled by the grid.
 
 Each frame is rendered; a pixel whose ray is opaque gives its median-depth surface point
-(dataset frame and units) and its rendered colour. Its instance is the target whose
-rendered mask M(r) / opacity, the weight-averaged grid score along the ray, is highest
-and above the threshold; that score is exported with it. Points outside the mask grid's
-box are left out (walls, floor), and one point is kept per `dedupe_voxel` cell.
+(dataset frame and units) and its rendered colour. Points outside the mask grid's box are
+left out (walls, floor). By default each point is then slid along its ray to where the
+photos of neighbouring frames agree best (`depth_refinement.py`): the field's depth of
+dark, weakly textured surfaces is centimetres off, the photos' is not. A point's instance
+is the target whose rendered mask M(r) / opacity, the weight-averaged grid score along
+the ray, is highest and above the threshold; that score is exported with it. One point is
+kept per `dedupe_voxel` cell.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Iterable, List
+from dataclasses import dataclass, replace
+from typing import Iterable, List, Optional
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from ipens_plugin.coordinates import dataset_to_training_points
+from ipens_plugin.depth_refinement import DepthRefinement
 from ipens_plugin.field_views import FieldViews
 from ipens_plugin.lifting import assign_instances
 from ipens_plugin.mask_grid import MaskGrid
+
+@dataclass
+class SurfacePoints:
+    """Opaque surface points inside a box, from every rendered frame, dataset frame and units."""
+
+    points: List[np.ndarray]
+    """Per frame, [M, 3] float64."""
+    colours: List[np.ndarray]
+    """Per frame, [M, 3] uint8 rendered colour."""
+    masks: List[Optional[np.ndarray]]
+    """Per frame, [M, N] rendered mask score / opacity of each target, None before lifting."""
+    occluder_z_depth: List[np.ndarray]
+    """Per frame, [H / stride, W / stride] rendered z-depth where the render is opaque, inf elsewhere."""
+    stride: int
 
 
 @dataclass
@@ -36,45 +53,55 @@ class InstancePoints:
     """[P] float32 mask score of the chosen (or best) target."""
 
 
+def collect_surface_points(
+    views: FieldViews,
+    aabb_training: torch.Tensor,
+    stride: int = 2,
+    min_opacity: float = 0.9,
+) -> SurfacePoints:
+    """Render every frame every `stride` pixels; keep opaque points inside `aabb_training` [2, 3] (training frame)."""
+    out = SurfacePoints(points=[], colours=[], masks=[], occluder_z_depth=[], stride=stride)
+    for index in tqdm(range(len(views)), desc="export: rendering frames"):
+        surface = views.render(index, stride=stride)
+        out.occluder_z_depth.append(surface.occluder_z_depth())
+        keep = (surface.accumulation >= min_opacity) & np.isfinite(surface.points_dataset).all(axis=-1)
+        keep &= views.in_box(surface.points_dataset, aabb_training)
+        out.points.append(surface.points_dataset[keep].astype(np.float64))
+        out.colours.append(surface.rgb[keep])
+        out.masks.append(None if surface.masks is None else surface.masks[keep] / surface.accumulation[keep][:, None])
+    return out
+
+
+def refine_surface_points(views: FieldViews, surface: SurfacePoints, refinement: DepthRefinement) -> SurfacePoints:
+    """`surface` with every frame's points slid along their rays to where the photos agree."""
+    return replace(surface, points=views.refine_points(surface.points, surface.occluder_z_depth, surface.stride, refinement))
+
+
 def collect_instance_points(
     views: FieldViews,
     grid: MaskGrid,
-    frame_indices: Iterable[int],
     stride: int = 2,
     min_opacity: float = 0.9,
     score_threshold: float = 0.0,
     dedupe_voxel: float = 0.05,
+    refinement: Optional[DepthRefinement] = None,
 ) -> InstancePoints:
-    """Render `frame_indices` every `stride` pixels and label their surface points with the grid."""
+    """Surface points of every frame inside the grid's box, labelled with the grid; one per `dedupe_voxel` cell."""
     if grid.is_empty:
         raise ValueError("export: the model's mask grid is empty; run lifting first (ns-train with --pipeline.prompts)")
     target_ids = np.asarray([0] + grid.target_ids, dtype=np.int32)
-    aabb = grid.aabb.detach().cpu().double()
-    points: List[np.ndarray] = []
-    colours: List[np.ndarray] = []
-    instances: List[np.ndarray] = []
-    scores: List[np.ndarray] = []
-    for index in tqdm(list(frame_indices), desc="export: rendering frames"):
-        surface = views.render(index, stride=stride)
-        opaque = (surface.accumulation >= min_opacity) & np.isfinite(surface.points_dataset).all(axis=-1)
-        frame_points = surface.points_dataset[opaque]
-        training = dataset_to_training_points(
-            torch.from_numpy(frame_points).double(), views.transform_3x4, views.scale
-        )
-        inside = ((training >= aabb[0]) & (training <= aabb[1])).all(dim=-1).numpy()
-        masks = surface.masks[opaque][inside] / surface.accumulation[opaque][inside][:, None]
-        channel, best = assign_instances(torch.from_numpy(masks), score_threshold)
-        points.append(frame_points[inside])
-        colours.append(surface.rgb[opaque][inside])
-        instances.append(target_ids[channel.numpy()])
-        scores.append(best.numpy().astype(np.float32))
-    all_points = np.concatenate(points)
+    surface = collect_surface_points(views, grid.aabb, stride, min_opacity)
+    if refinement is not None:
+        surface = refine_surface_points(views, surface, refinement)
+    masks = np.concatenate(surface.masks)
+    channel, best = assign_instances(torch.from_numpy(masks), score_threshold)
+    all_points = np.concatenate(surface.points)
     keys = np.floor(all_points / dedupe_voxel).astype(np.int64)
     _, keep = np.unique(keys, axis=0, return_index=True)
     keep.sort()
     return InstancePoints(
         points=all_points[keep].astype(np.float32),
-        colours=np.concatenate(colours)[keep],
-        instance=np.concatenate(instances)[keep].astype(np.int32),
-        score=np.concatenate(scores)[keep],
+        colours=np.concatenate(surface.colours)[keep],
+        instance=target_ids[channel.numpy()][keep].astype(np.int32),
+        score=best.numpy().astype(np.float32)[keep],
     )

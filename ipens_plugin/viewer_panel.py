@@ -419,10 +419,8 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
 
     def _export(self) -> None:
         from ipens_plugin.exporters.ipens_exporters import IPENSExporter
-        from ipens_plugin.instance_export import collect_instance_points
         from ipens_plugin.traits.cli import TraitsArgs
         from ipens_plugin.traits.cli import run as run_traits
-        from ipens_plugin.traits.preprocess import units_per_cm
 
         out = Path(self._export_path.value).expanduser()
         grid = self._pipeline.model.mask_grid
@@ -436,19 +434,9 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
         )
         if out.exists() and any(out.iterdir()) and not exporter.overwrite:
             raise FileExistsError(f"{out} holds files; tick 'Replace existing export' to replace it")
-        views = self._pipeline.views
-        per_cm, _ = units_per_cm(views.frames.units)
-        self._show_progress("Export: rendering frames", 0.1)
+        self._show_progress("Export: rendering frames and refining depths", 0.1)
         with self._model_lock():
-            instances = collect_instance_points(
-                views,
-                grid,
-                range(len(views)),
-                stride=exporter.stride,
-                min_opacity=exporter.min_opacity,
-                score_threshold=exporter.score_threshold,
-                dedupe_voxel=0.05 * per_cm,
-            )
+            instances = exporter.collect(self._pipeline)
         self._show_progress("Export: writing instances and traits", 0.7)
         exporter.write_instances(self._pipeline, instances, out)
         run_traits(TraitsArgs(instances=out / "instances.ply", output=out / "traits.csv", overwrite=True, quiet=True))

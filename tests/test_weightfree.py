@@ -92,6 +92,7 @@ def flat_surface(points: np.ndarray, stride: int = 1) -> FrameSurface:
     h, w = points.shape[:2]
     return FrameSurface(
         points_dataset=points.astype(np.float32),
+        z_depth=np.zeros((h, w), np.float32),
         rgb=np.zeros((h, w, 3), np.uint8),
         accumulation=np.ones((h, w), np.float32),
         masks=None,

@@ -4,7 +4,8 @@ SAM2 carries masks through a video with a learned memory. Here the trained radia
 field plays that role: it knows the 3D surface behind every pixel of every frame.
 
 1. Surface: every frame is rendered once; each opaque pixel's median-depth point (dataset
-   frame) joins a surface cloud, voxel-averaged, with the photo's colour.
+   frame), inside the plant's box slid along its ray to where the photos agree
+   (`depth_refinement.py`), joins a surface cloud, voxel-averaged, with the photo's colour.
 2. Seeds: each click of each target is lifted to the surface point under it.
 3. Growth: all targets grow at once over a k-nearest-neighbour graph of the surface by
    multi-source Dijkstra; an edge costs its length times exp(colour_weight * colour step),
@@ -39,6 +40,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from ipens_plugin.depth_refinement import DepthRefinement
 from ipens_plugin.field_views import FieldViews, FrameSurface
 from ipens_plugin.prompts import PromptSet
 from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
@@ -79,6 +81,9 @@ class WeightFreeConfig:
     """A pixel changes label when the new label's colour model beats its own by this log-likelihood ratio."""
     refine_iterations: int = 2
     """Rounds of refinement (a label moves at most `refine_radius_px` per round)."""
+    refine_depth: bool = True
+    """Slide the field's surface points inside the plant's box along their rays to where the photos agree
+    (`depth_refinement.py`) before building the surface cloud."""
     warn_photo_error: float = 12.0
     """Warn when the field's renders differ from the photos by more than this mean absolute error (RGB 0-255)."""
 
@@ -369,5 +374,9 @@ class WeightFreeSegmenter(Segmenter):
         surfaces = [
             self.views.render(i, self.render_stride) for i in tqdm(range(len(frames)), desc="weight-free: rendering frames")
         ]
+        if self.config.refine_depth:
+            surfaces = self.views.refine_surfaces(
+                surfaces, self.views.model.object_aabb, self.config.min_opacity, DepthRefinement.in_cm(scale)
+            )
         images = [frames.image(i) for i in range(len(frames))]
         return segment_surfaces(surfaces, images, prompts, self.config, scale)
