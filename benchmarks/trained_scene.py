@@ -56,7 +56,11 @@ def lite_config_digest() -> str:
 
 
 def trained_pipeline(species: str, steps: int = 3000, **scene_args) -> Tuple[IPENSPipeline, Path]:
-    """The pipeline of a field trained on the scene (trained on first use, then loaded)."""
+    """The pipeline of a field trained on the scene (trained on first use, then loaded).
+
+    Lifting settings (lambda, mask grid resolution) are those of today's ipens-lite preset,
+    not those saved with the cached run: they do not change the field.
+    """
     data = scene(species, **scene_args)
     marker = data / f".trained-{steps}-{lite_config_digest()}"
     if marker.is_file() and Path(marker.read_text()).is_file():
@@ -65,4 +69,7 @@ def trained_pipeline(species: str, steps: int = 3000, **scene_args) -> Tuple[IPE
         config_path, _ = train_field(data, steps)
         marker.write_text(str(config_path))
     _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    preset = ipens_lite_trainer_config().pipeline
+    pipeline.config.lifting_lambda = preset.lifting_lambda
+    pipeline.config.model.mask_grid_resolution = preset.model.mask_grid_resolution
     return pipeline, data

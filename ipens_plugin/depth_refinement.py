@@ -81,7 +81,7 @@ def _sample_image(image: Tensor, pixels: Tensor) -> Tensor:
 
 
 def _as_float_image(image: np.ndarray) -> Tensor:
-    return torch.from_numpy(np.ascontiguousarray(image[..., :3])).permute(2, 0, 1).float() / 255.0
+    return torch.from_numpy(np.asarray(image[..., :3], dtype=np.float32) / 255.0).permute(2, 0, 1)
 
 
 def refine_points_along_rays(

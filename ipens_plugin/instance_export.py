@@ -5,9 +5,11 @@ Each frame is rendered; a pixel whose ray is opaque gives its median-depth surfa
 left out (walls, floor). By default each point is then slid along its ray to where the
 photos of neighbouring frames agree best (`depth_refinement.py`): the field's depth of
 dark, weakly textured surfaces is centimetres off, the photos' is not. A point's instance
-is the target whose rendered mask M(r) / opacity, the weight-averaged grid score along
-the ray, is highest and above the threshold; that score is exported with it. One point is
-kept per `dedupe_voxel` cell.
+is the target whose grid score at the point itself (trilinear) is highest and above the
+threshold; that score is exported with it. The score at the point, not the ray's
+weight-averaged M(r): a refined point may have left the blur of weights it came from
+(onto the background behind a thin leaf, say), and its label must follow it. One point
+is kept per `dedupe_voxel` cell.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ipens_plugin.coordinates import dataset_to_training_points
 from ipens_plugin.depth_refinement import DepthRefinement
 from ipens_plugin.field_views import FieldViews
 from ipens_plugin.lifting import assign_instances
@@ -32,8 +35,6 @@ class SurfacePoints:
     """Per frame, [M, 3] float64."""
     colours: List[np.ndarray]
     """Per frame, [M, 3] uint8 rendered colour."""
-    masks: List[Optional[np.ndarray]]
-    """Per frame, [M, N] rendered mask score / opacity of each target, None before lifting."""
     occluder_z_depth: List[np.ndarray]
     """Per frame, [H / stride, W / stride] rendered z-depth where the render is opaque, inf elsewhere."""
     stride: int
@@ -60,7 +61,7 @@ def collect_surface_points(
     min_opacity: float = 0.9,
 ) -> SurfacePoints:
     """Render every frame every `stride` pixels; keep opaque points inside `aabb_training` [2, 3] (training frame)."""
-    out = SurfacePoints(points=[], colours=[], masks=[], occluder_z_depth=[], stride=stride)
+    out = SurfacePoints(points=[], colours=[], occluder_z_depth=[], stride=stride)
     for index in tqdm(range(len(views)), desc="export: rendering frames"):
         surface = views.render(index, stride=stride)
         out.occluder_z_depth.append(surface.occluder_z_depth())
@@ -68,7 +69,6 @@ def collect_surface_points(
         keep &= views.in_box(surface.points_dataset, aabb_training)
         out.points.append(surface.points_dataset[keep].astype(np.float64))
         out.colours.append(surface.rgb[keep])
-        out.masks.append(None if surface.masks is None else surface.masks[keep] / surface.accumulation[keep][:, None])
     return out
 
 
@@ -93,9 +93,9 @@ def collect_instance_points(
     surface = collect_surface_points(views, grid.aabb, stride, min_opacity)
     if refinement is not None:
         surface = refine_surface_points(views, surface, refinement)
-    masks = np.concatenate(surface.masks)
-    channel, best = assign_instances(torch.from_numpy(masks), score_threshold)
     all_points = np.concatenate(surface.points)
+    training = dataset_to_training_points(torch.from_numpy(all_points), views.transform_3x4, views.scale)
+    channel, best = assign_instances(grid.query(training.float().to(grid.aabb.device)).float().cpu(), score_threshold)
     keys = np.floor(all_points / dedupe_voxel).astype(np.int64)
     _, keep = np.unique(keys, axis=0, return_index=True)
     keep.sort()

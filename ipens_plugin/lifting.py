@@ -24,7 +24,7 @@ Label convention for rays: 1..N = channel (target) index, 0 = none of the target
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Tuple
+from typing import Iterable, Tuple, Union
 
 import torch
 from nerfstudio.utils.math import intersect_aabb
@@ -83,12 +83,16 @@ class VoteAccumulator:
             offsets = channel[:, None] * self.resolution**3 + indices[labelled]
             self.votes.index_add_(0, offsets.reshape(-1), contributions[labelled].reshape(-1))
 
-    def scores(self, lam: float, min_support: float = 1e-6) -> Tensor:
-        """V_i = (1 + lambda) A_i / B - lambda as [N, R, R, R]; unseen voxels get -lambda."""
+    def scores(self, lam: Union[float, Tensor], min_support: float = 1e-6) -> Tensor:
+        """V_i = (1 + lambda_i) A_i / B - lambda_i as [N, R, R, R]; unseen voxels get -lambda_i.
+
+        `lam` is one lambda for every target or one per target [N].
+        """
         r = self.resolution
         votes = self.votes.view(self.num_targets, -1)
         seen = self.support > min_support
         fraction = torch.where(seen, votes / self.support.clamp_min(min_support), torch.zeros_like(votes))
+        lam = torch.as_tensor(lam, dtype=votes.dtype, device=votes.device).reshape(-1, 1)
         return ((1 + lam) * fraction - lam).view(self.num_targets, r, r, r)
 
 
@@ -98,18 +102,20 @@ def render_masks(values: Tensor, aabb: Tensor, positions: Tensor, weights: Tenso
     return (weights[..., None] * sampled).sum(dim=-2)
 
 
-def projection_loss(rendered: Tensor, labels: Tensor, lam: float) -> Tensor:
-    """The paper's L_proj summed over targets, for rendered masks [R, N] and ray labels [R]."""
+def projection_loss(rendered: Tensor, labels: Tensor, lam: Union[float, Tensor]) -> Tensor:
+    """The paper's L_proj summed over targets, for rendered masks [R, N] and ray labels [R]; `lam` scalar or [N]."""
     informative = labels >= 0
     rendered = rendered[informative]
     labels = labels[informative]
     channels = torch.arange(1, rendered.shape[1] + 1, device=labels.device)
     target = (labels[:, None] == channels[None]).to(rendered.dtype)
-    return -(target * rendered).sum() + lam * ((1 - target) * rendered).sum()
+    lam = torch.as_tensor(lam, dtype=rendered.dtype, device=rendered.device)
+    return -(target * rendered).sum() + (lam * (1 - target) * rendered).sum()
 
 
 def lift_sgd(
-    chunks: Iterable[RayChunk], num_targets: int, resolution: int, aabb: Tensor, lam: float, lr: float = 0.1
+    chunks: Iterable[RayChunk], num_targets: int, resolution: int, aabb: Tensor, lam: Union[float, Tensor],
+    lr: float = 0.1,
 ) -> Tensor:
     """The paper's lifting: SGD on L_proj over chunks of rays, from V = 0. Returns raw V [N, R, R, R]."""
     values = torch.zeros(num_targets, resolution, resolution, resolution, device=aabb.device, requires_grad=True)

@@ -67,10 +67,13 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     """Side in pixels of residual handling's square kernel; default the paper's 5 px per 720 px of image height."""
     lifting: Literal["linear", "sgd"] = "linear"
     """linear: one pass of votes (fast, default); sgd: the paper's SGD on L_proj."""
-    lifting_lambda: float = 0.15
+    lifting_lambda: float = 0.3
     """lambda of L_proj: weight of the penalty for mask outside the 2D mask. A voxel joins target i when more
-    than lambda / (1 + lambda) of its weighted views say i: 0.15 (13 %) keeps thin organs that a
+    than lambda / (1 + lambda) of its weighted views say i: 0.3 (23 %) keeps thin organs that a
     partly transparent field also shows in views of what lies behind them (docs/how-it-works.md)."""
+    lifting_class_lambda: Tuple[Tuple[str, float], ...] = (("grain", 0.05),)
+    """Per-class lambdas that replace `lifting_lambda` for targets of that label: a grain is 1-2 px in
+    most views, so few of the views through its voxels hit it."""
     lifting_lr: float = 0.1
     """SGD learning rate (only for `--pipeline.lifting sgd`)."""
     lifting_chunk_rays: int = 1 << 14
@@ -253,16 +256,18 @@ class IPENSPipeline(VanillaPipeline):
         aabb = self.grid_aabb().to(self.device)
         resolution = self.config.model.mask_grid_resolution
         n_targets = len(prompts.targets)
+        by_class = {label.lower(): value for label, value in self.config.lifting_class_lambda}
+        lam = torch.tensor(
+            [by_class.get(t.label.lower(), self.config.lifting_lambda) for t in prompts.targets], device=self.device
+        )
         start = time.perf_counter()
         if self.config.lifting == "sgd":
-            scores = lift_sgd(
-                self.ray_chunks(aabb, progress), n_targets, resolution, aabb, self.config.lifting_lambda, self.config.lifting_lr
-            )
+            scores = lift_sgd(self.ray_chunks(aabb, progress), n_targets, resolution, aabb, lam, self.config.lifting_lr)
         else:
             accumulator = VoteAccumulator(n_targets, resolution, aabb)
             for chunk in self.ray_chunks(aabb, progress):
                 accumulator.add(chunk)
-            scores = accumulator.scores(self.config.lifting_lambda)
+            scores = accumulator.scores(lam)
         self.model.mask_grid.set_scores(scores, aabb, prompts.ids, [t.label for t in prompts.targets])
         CONSOLE.print(
             f"[bold]IPENS[/bold]: lifted {n_targets} targets into a {resolution}^3 grid "

@@ -85,6 +85,24 @@ def test_linear_and_sgd_lifting_give_the_same_segmentation():
     assert torch.equal(linear_instance, sgd_instance)
 
 
+def test_per_target_lambda_scores_each_channel_with_its_own_lambda():
+    """Per-class lambdas: channel i of the scores is what lifting with lambda_i alone gives, in both ways."""
+    chunks = _scene_chunks()
+    resolution = 16
+    accumulator = VoteAccumulator(2, resolution, AABB)
+    for chunk in chunks:
+        accumulator.add(chunk)
+    per_target = accumulator.scores(torch.tensor([0.05, 1.0]))
+    assert torch.allclose(per_target[0], accumulator.scores(0.05)[0])
+    assert torch.allclose(per_target[1], accumulator.scores(1.0)[1])
+    assert not torch.allclose(per_target[0], accumulator.scores(1.0)[0])
+    sgd = lift_sgd(chunks, 2, resolution, AABB, torch.tensor([0.05, 1.0]), lr=0.1)
+    seen = accumulator.support.view(resolution, resolution, resolution) > 1e-6
+    linear_instance, _ = assign_instances(per_target.permute(1, 2, 3, 0)[seen])
+    sgd_instance, _ = assign_instances(sgd.permute(1, 2, 3, 0)[seen])
+    assert torch.equal(linear_instance, sgd_instance)
+
+
 def test_lifted_grid_reproduces_the_2d_labels():
     chunks = _scene_chunks(seed=1)
     accumulator = VoteAccumulator(2, 32, AABB)
