@@ -69,7 +69,7 @@ def surface_accuracy(pipeline, data: Path, tolerance_cm: float = 0.5) -> Dict[st
     views = pipeline.views
     rendered = collect_surface_points(views, pipeline.grid_aabb(), stride=2)
     start = time.perf_counter()
-    refined = refine_surface_points(views, rendered, DepthRefinement.in_cm(per_cm=1.0))
+    refined = refine_surface_points(views, rendered, DepthRefinement.in_cm(per_cm=1.0), pipeline.grid_aabb())
     print(f"depth refinement of {sum(len(p) for p in rendered.points)} points: {time.perf_counter() - start:.1f} s")
     out = {}
     for name, surface in (("rendered", rendered), ("refined", refined)):

@@ -174,7 +174,7 @@ def oracle_surfaces(species: str, seed: int, frames: int, width: int, height: in
         points = np.where(ok[:, None], c2w[:3, 3] + dirs * np.where(ok, t, 0.0)[:, None], np.nan).reshape(height, width, 3)
         z_depth = np.where(ok, t * (dirs @ -c2w[:3, 2]), np.inf).reshape(height, width)
         out.append(FrameSurface(points.astype(np.float32), z_depth.astype(np.float32), np.zeros((height, width, 3), np.uint8),
-                                ok.reshape(height, width).astype(np.float32), None, 1))
+                                ok.reshape(height, width).astype(np.float32), 1))
     return out
 
 

@@ -8,7 +8,6 @@ and `dataparser_scale` = s. Everything a user sees is in the dataset frame.
 from __future__ import annotations
 
 import numpy as np
-import torch
 from torch import Tensor
 
 

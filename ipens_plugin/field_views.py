@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import List, Optional
+from typing import List
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ OCCLUDER_OPACITY = 0.5
 
 @dataclass
 class FrameSurface:
-    """What the field renders for one dataset frame, at `stride` (1 = original pixels)."""
+    """What the field renders for one dataset frame, at `stride` (1 = original pixels); no masks."""
 
     points_dataset: np.ndarray
     """[H, W, 3] float32 median-depth surface point of each pixel, dataset frame and units."""
@@ -39,8 +39,6 @@ class FrameSurface:
     """[H, W, 3] uint8 rendered colour."""
     accumulation: np.ndarray
     """[H, W] float32 opacity along the ray."""
-    masks: Optional[np.ndarray]
-    """[H, W, N] float32 rendered mask score of each target, or None before lifting."""
     stride: int
 
     def occluder_z_depth(self) -> np.ndarray:
@@ -83,14 +81,15 @@ class FieldViews:
         bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
         was_training = self.model.training
         self.model.eval()
+        self.model.mask_outputs = False
         try:
             outputs = self.model.get_outputs_for_camera_ray_bundle(bundle)
         finally:
+            self.model.mask_outputs = True
             self.model.train(was_training)
         depth = outputs["depth"]
         points_training = bundle.origins + bundle.directions * depth
         points = training_to_dataset_points(points_training.double().cpu(), self.transform_3x4, self.scale)
-        masks = outputs.get("ipens_masks")
         points_dataset = points.float().numpy()
         _, z_depth = project_points(points_dataset, self.frames.c2w[frame_index], self.frames.intrinsics[frame_index])
         return FrameSurface(
@@ -98,7 +97,6 @@ class FieldViews:
             z_depth=z_depth.reshape(points_dataset.shape[:2]).astype(np.float32),
             rgb=(outputs["rgb"].clamp(0, 1) * 255).round().byte().cpu().numpy(),
             accumulation=outputs["accumulation"][..., 0].float().cpu().numpy(),
-            masks=None if masks is None else masks.float().cpu().numpy(),
             stride=stride,
         )
 

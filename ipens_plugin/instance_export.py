@@ -15,7 +15,7 @@ is kept per `dedupe_voxel` cell.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Iterable, List, Optional
+from typing import List, Optional
 
 import numpy as np
 import torch
@@ -72,9 +72,18 @@ def collect_surface_points(
     return out
 
 
-def refine_surface_points(views: FieldViews, surface: SurfacePoints, refinement: DepthRefinement) -> SurfacePoints:
-    """`surface` with every frame's points slid along their rays to where the photos agree."""
-    return replace(surface, points=views.refine_points(surface.points, surface.occluder_z_depth, surface.stride, refinement))
+def refine_surface_points(
+    views: FieldViews, surface: SurfacePoints, refinement: DepthRefinement, aabb_training: torch.Tensor
+) -> SurfacePoints:
+    """`surface` with every frame's points slid along their rays to where the photos agree; points
+    that this moves out of `aabb_training` [2, 3] are dropped, as if they had been rendered there."""
+    refined = views.refine_points(surface.points, surface.occluder_z_depth, surface.stride, refinement)
+    inside = [views.in_box(points, aabb_training) for points in refined]
+    return replace(
+        surface,
+        points=[points[keep] for points, keep in zip(refined, inside)],
+        colours=[colours[keep] for colours, keep in zip(surface.colours, inside)],
+    )
 
 
 def collect_instance_points(
@@ -92,7 +101,7 @@ def collect_instance_points(
     target_ids = np.asarray([0] + grid.target_ids, dtype=np.int32)
     surface = collect_surface_points(views, grid.aabb, stride, min_opacity)
     if refinement is not None:
-        surface = refine_surface_points(views, surface, refinement)
+        surface = refine_surface_points(views, surface, refinement, grid.aabb)
     all_points = np.concatenate(surface.points)
     training = dataset_to_training_points(torch.from_numpy(all_points), views.transform_3x4, views.scale)
     channel, best = assign_instances(grid.query(training.float().to(grid.aabb.device)).float().cpu(), score_threshold)

@@ -71,6 +71,8 @@ class IPENSModel(NerfactoModel):
             self._use_plane_fields()
         self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.object_aabb)
         self._captured: Optional[Tuple[Tensor, RaySamples]] = None
+        self.mask_outputs = True
+        """Whether eval renders include the masks; surface renders (export, segmenters) switch it off."""
         self.renderer_expected_depth.register_forward_hook(self._capture_final_samples, with_kwargs=True)
 
     def _use_plane_fields(self) -> None:
@@ -101,7 +103,7 @@ class IPENSModel(NerfactoModel):
 
     def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
         """Keep the weights nerfacto renders with, so masks reuse them instead of a second pass."""
-        if not self.training and not self.mask_grid.is_empty:
+        if not self.training and self.mask_outputs and not self.mask_grid.is_empty:
             self._captured = (kwargs["weights"], kwargs["ray_samples"])
 
     @torch.no_grad()

@@ -95,7 +95,6 @@ def flat_surface(points: np.ndarray, stride: int = 1) -> FrameSurface:
         z_depth=np.zeros((h, w), np.float32),
         rgb=np.zeros((h, w, 3), np.uint8),
         accumulation=np.ones((h, w), np.float32),
-        masks=None,
         stride=stride,
     )
 
