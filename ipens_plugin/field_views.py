@@ -1,9 +1,10 @@
 """Rendering any frame of the dataset through the trained model, with results in the dataset frame.
 
-The segmenters, the export and the viewer all need "what the field sees from camera k":
-colour, opacity, the surface point of each pixel and, once lifted, each target's mask.
-Cameras are those of transforms.json (all frames, held-out ones too), moved into the
-training frame once here; surface points come back in the dataset frame.
+The segmenters and the export need "what the field sees from camera k": colour, opacity
+and the surface point of each pixel, and those points refined against the photos
+(`depth_refinement.py`). Cameras are those of transforms.json (all frames, held-out ones
+too), moved into the training frame once here; surface points come back in the dataset
+frame. Masks are not rendered here: the export reads the grid at each point.
 """
 
 from __future__ import annotations
