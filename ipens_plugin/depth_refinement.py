@@ -28,6 +28,8 @@ import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
+from ipens_plugin.prompt_geometry import project_points
+
 REFINE_SEARCH_CM = 3.0
 """Default half-width of the depth search: the field's depth of soil and pot is off by up to about 3 cm."""
 REFINE_STEP_CM = 0.1
@@ -64,12 +66,11 @@ def neighbour_frames(c2w: np.ndarray, frame: int, count: int, max_angle_deg: flo
     return [int(j) for j in order if j != frame and min_angle_deg < angle[j] <= max_angle_deg][:count]
 
 
-def _project(points: Tensor, c2w: Tensor, intrinsics: Tensor) -> Tuple[Tensor, Tensor]:
-    """Pixels [..., 2] and z-depth [...] (along the viewing axis) of dataset-frame points in an OpenGL camera."""
-    local = (points - c2w[:3, 3]) @ c2w[:3, :3]
-    z = -local[..., 2]
-    fx, fy, cx, cy = intrinsics
-    return torch.stack([cx + fx * local[..., 0] / z, cy - fy * local[..., 1] / z], dim=-1), z
+def _project(points: Tensor, c2w: np.ndarray, intrinsics: np.ndarray) -> Tuple[Tensor, Tensor]:
+    """`prompt_geometry.project_points` for a tensor of any leading shape: pixels [..., 2], z-depth [...]."""
+    pixels, z = project_points(points.reshape(-1, 3).numpy(), c2w, intrinsics)
+    shape = points.shape[:-1]
+    return torch.from_numpy(pixels).reshape(*shape, 2), torch.from_numpy(z).reshape(shape)
 
 
 def _sample_image(image: Tensor, pixels: Tensor) -> Tensor:
@@ -113,20 +114,21 @@ def refine_points_along_rays(
         raise ValueError(f"depth refinement: search and step must be positive (got {search}, {step})")
     if len(points) == 0 or len(neighbours) < 2:
         return np.asarray(points, dtype=np.float64).copy()
-    cams = torch.from_numpy(np.asarray(c2w, dtype=np.float64))
-    intr = torch.from_numpy(np.asarray(intrinsics, dtype=np.float64))
+    c2w = np.asarray(c2w, dtype=np.float64)
+    intrinsics = np.asarray(intrinsics, dtype=np.float64)
     offsets = torch.arange(-search, search + 0.5 * step, step, dtype=torch.float64)
     side = torch.arange(-patch_radius_px, patch_radius_px + 1, dtype=torch.float64)
     patch = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)
     centre = len(patch) // 2
     reference = _as_float_image(images(frame))
     others = {j: _as_float_image(images(j)) for j in neighbours}
-    fx, fy, cx, cy = intr[frame]
-    rotation, origin = cams[frame, :3, :3], cams[frame, :3, 3]
+    occluder_depths = {j: torch.from_numpy(np.asarray(z_depth_maps[j], dtype=np.float64)) for j in neighbours}
+    fx, fy, cx, cy = (float(v) for v in intrinsics[frame])
+    rotation, origin = torch.from_numpy(c2w[frame, :3, :3]), torch.from_numpy(c2w[frame, :3, 3])
     refined = []
     for start in range(0, len(points), chunk):
         p = torch.from_numpy(np.asarray(points[start : start + chunk], dtype=np.float64))
-        pixel, z = _project(p, cams[frame], intr[frame])
+        pixel, z = _project(p, c2w[frame], intrinsics[frame])
         patch_pixels = pixel[:, None, :] + patch[None]
         rays_cam = torch.stack(
             [(patch_pixels[..., 0] - cx) / fx, -(patch_pixels[..., 1] - cy) / fy, -torch.ones_like(patch_pixels[..., 0])],
@@ -139,10 +141,10 @@ def refine_points_along_rays(
         candidates = origin + (rays_cam[:, None] * z_candidates[..., None, None]) @ rotation.T
         costs = []
         for j in neighbours:
-            pixel_j, z_j = _project(candidates, cams[j], intr[j])
+            pixel_j, z_j = _project(candidates, c2w[j], intrinsics[j])
             height, width = others[j].shape[1:]
             inside = ((pixel_j[..., 0] >= 0) & (pixel_j[..., 0] < width) & (pixel_j[..., 1] >= 0) & (pixel_j[..., 1] < height)).all(-1)
-            depth_map = torch.from_numpy(np.asarray(z_depth_maps[j], dtype=np.float64))
+            depth_map = occluder_depths[j]
             row = (pixel_j[..., centre, 1] // depth_map_stride).long().clamp(0, depth_map.shape[0] - 1)
             col = (pixel_j[..., centre, 0] // depth_map_stride).long().clamp(0, depth_map.shape[1] - 1)
             hidden = z_j[..., centre] > depth_map[row, col] + search
