@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 import numpy as np
 import torch
@@ -33,13 +33,14 @@ class FrameSurface:
     """What the field renders for one dataset frame, at `stride` (1 = original pixels); no masks."""
 
     points_dataset: np.ndarray
-    """[H, W, 3] float32 median-depth surface point of each pixel, dataset frame and units."""
+    """[H, W, 3] float32 median-depth surface point of each pixel, dataset frame and units (of the
+    samples inside the box when rendered with one)."""
     z_depth: np.ndarray
     """[H, W] float32 depth of that point along the camera's viewing axis, dataset units."""
     rgb: np.ndarray
     """[H, W, 3] uint8 rendered colour."""
     accumulation: np.ndarray
-    """[H, W] float32 opacity along the ray."""
+    """[H, W] float32 opacity along the ray (inside the box when rendered with one)."""
     stride: int
 
     def occluder_z_depth(self) -> np.ndarray:
@@ -74,8 +75,13 @@ class FieldViews:
         return len(self.frames)
 
     @torch.no_grad()
-    def render(self, frame_index: int, stride: int = 1) -> FrameSurface:
-        """Render dataset frame `frame_index`, every `stride`-th pixel in x and y."""
+    def render(self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None) -> FrameSurface:
+        """Render dataset frame `frame_index`, every `stride`-th pixel in x and y.
+
+        With `box_training` ([2, 3], training frame) depth and opacity are those of what the
+        field puts inside that box (`box_depth.py`): thin organs get their own depth, not the
+        wall's behind them.
+        """
         camera = self.cameras[frame_index : frame_index + 1].to(self.model.device)
         if stride > 1:
             camera.rescale_output_resolution(1.0 / stride)
@@ -83,12 +89,16 @@ class FieldViews:
         was_training = self.model.training
         self.model.eval()
         self.model.mask_outputs = False
+        self.model.surface_box = box_training
         try:
             outputs = self.model.get_outputs_for_camera_ray_bundle(bundle)
         finally:
             self.model.mask_outputs = True
+            self.model.surface_box = None
             self.model.train(was_training)
-        depth = outputs["depth"]
+        in_box = box_training is not None
+        depth = outputs["box_depth" if in_box else "depth"]
+        accumulation = outputs["box_accumulation" if in_box else "accumulation"]
         points_training = bundle.origins + bundle.directions * depth
         points = training_to_dataset_points(points_training.double().cpu(), self.transform_3x4, self.scale)
         points_dataset = points.float().numpy()
@@ -97,7 +107,7 @@ class FieldViews:
             points_dataset=points_dataset,
             z_depth=z_depth.reshape(points_dataset.shape[:2]).astype(np.float32),
             rgb=(outputs["rgb"].clamp(0, 1) * 255).round().byte().cpu().numpy(),
-            accumulation=outputs["accumulation"][..., 0].float().cpu().numpy(),
+            accumulation=accumulation[..., 0].float().cpu().numpy(),
             stride=stride,
         )
 

@@ -7,7 +7,9 @@ configures it for a CPU. The model adds:
 - `mask_grid`, saved in the checkpoint, filled by lifting (see `lifting.py`);
 - `sample_weights`, the no-grad density pass lifting and export need (no colour MLP);
 - per-ray mask outputs `ipens_masks` [R, N] and `ipens_instances` (an RGB view of the
-  instances in their colours) whenever the grid is filled and the model is not training.
+  instances in their colours) whenever the grid is filled and the model is not training;
+- `box_depth` and `box_accumulation` [R, 1], the median depth and opacity of the samples
+  inside `surface_box` (see `box_depth.py`), whenever that box is set and not training.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
+from ipens_plugin.box_depth import in_box_median_depth
 from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
@@ -73,6 +76,8 @@ class IPENSModel(NerfactoModel):
         self._captured: Optional[Tuple[Tensor, RaySamples]] = None
         self.mask_outputs = True
         """Whether eval renders include the masks; surface renders (export, segmenters) switch it off."""
+        self.surface_box: Optional[Tensor] = None
+        """[2, 3] training-frame box whose in-box depth and opacity eval renders add (None: not rendered)."""
         self.renderer_expected_depth.register_forward_hook(self._capture_final_samples, with_kwargs=True)
 
     def _use_plane_fields(self) -> None:
@@ -102,8 +107,9 @@ class IPENSModel(NerfactoModel):
         self.density_fns = [network.density_fn for network in self.proposal_networks]
 
     def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
-        """Keep the weights nerfacto renders with, so masks reuse them instead of a second pass."""
-        if not self.training and self.mask_outputs and not self.mask_grid.is_empty:
+        """Keep the weights nerfacto renders with, so masks and box depths reuse them instead of a second pass."""
+        wants_masks = self.mask_outputs and not self.mask_grid.is_empty
+        if not self.training and (wants_masks or self.surface_box is not None):
             self._captured = (kwargs["weights"], kwargs["ray_samples"])
 
     @torch.no_grad()
@@ -118,14 +124,20 @@ class IPENSModel(NerfactoModel):
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor]:
         outputs = super().get_outputs(ray_bundle)
-        if self._captured is not None:
-            weights, ray_samples = self._captured
-            self._captured = None
-            masks = render_masks(
-                self.mask_grid.scores, self.mask_grid.aabb, ray_samples.frustums.get_positions(), weights[..., 0]
-            )
+        if self._captured is None:
+            return outputs
+        weights, ray_samples = self._captured
+        self._captured = None
+        positions = ray_samples.frustums.get_positions()
+        if self.mask_outputs and not self.mask_grid.is_empty:
+            masks = render_masks(self.mask_grid.scores, self.mask_grid.aabb, positions, weights[..., 0])
             outputs["ipens_masks"] = masks
             outputs["ipens_instances"] = self.instance_rgb(outputs["rgb"], masks)
+        if self.surface_box is not None:
+            t_mid = ((ray_samples.frustums.starts + ray_samples.frustums.ends) / 2)[..., 0]
+            depth, opacity = in_box_median_depth(weights[..., 0], positions, t_mid, self.surface_box.to(positions.device))
+            outputs["box_depth"] = depth[:, None]
+            outputs["box_accumulation"] = opacity[:, None]
         return outputs
 
     def instance_rgb(self, rgb: Tensor, masks: Tensor) -> Tensor:

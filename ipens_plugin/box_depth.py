@@ -1,0 +1,35 @@
+"""What a ray sees inside a box: the median depth and opacity of its samples within the plant's box.
+
+A 1-3 px leaf or stem in front of the booth is rendered semi-transparent by a CPU-sized
+field: its weight along the ray is often 0.2-0.4 and the wall behind it takes the rest, so
+the ray's median depth lands on the wall, ~1 m behind the organ. Counting only the weights
+of samples inside the plant's box puts the depth on the organ, and the opacity in the box
+says how much plant (or pot, or soil) the pixel shows.
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import torch
+from torch import Tensor
+
+
+def in_box_median_depth(weights: Tensor, positions: Tensor, t_mid: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
+    """(depth [R], opacity [R]) of the samples inside `aabb` [2, 3], all in the same (training) frame.
+
+    `weights` [R, S] are the rendering weights of samples at `positions` [R, S, 3] with ray
+    distances `t_mid` [R, S]. The depth is the ray distance where the in-box weights reach
+    half their sum (nerfstudio's median depth, restricted to the box); the opacity is that
+    sum. A ray with no weight inside the box gets its last sample's distance and opacity 0.
+    """
+    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
+    box_weights = weights * inside
+    opacity = box_weights.sum(dim=-1)
+    cumulative = torch.cumsum(box_weights, dim=-1)
+    half = (0.5 * opacity)[:, None]
+    index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left").clamp(max=t_mid.shape[-1] - 1)
+    depth = torch.gather(t_mid, -1, index)[:, 0]
+    empty = opacity <= 0
+    depth = torch.where(empty, t_mid[:, -1], depth)
+    return depth, opacity
