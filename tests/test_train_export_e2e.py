@@ -122,3 +122,32 @@ def test_ns_export_instances_and_traits(trained):
         rows = list(csv.DictReader(handle))
     assert list(rows[0])[:8] == ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
     assert {int(r["id"]) for r in rows} <= {t["id"] for t in meta["targets"]}
+
+
+def test_weightfree_segmenter_renders_inside_the_plants_box(trained):
+    """The weight-free segmenter on a real trained field: in-box renders and labels for every frame."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from ipens_plugin.prompts import load_prompts
+    from ipens_plugin.segmenters.frames import DatasetFrameSource
+    from ipens_plugin.segmenters.weightfree import WeightFreeSegmenter
+
+    _, scene, _, _, config = trained
+    allow_nerfstudio_checkpoints()
+    _, pipeline, _, _ = eval_setup(config, test_mode="inference")
+    views = pipeline.views
+    box = pipeline.model.object_aabb
+    whole, inside = views.render(0), views.render(0, box_training=box)
+    assert (inside.accumulation <= whole.accumulation + 1e-4).all()
+    assert inside.accumulation.max() > 0.5  # the plant and pot are in the box
+    seen = inside.accumulation > 0.05
+    assert views.in_box(inside.points_dataset[seen], box).mean() > 0.999
+    assert not views.in_box(whole.points_dataset[whole.accumulation > 0.5], box).all()  # walls and floor are not
+
+    source = DatasetFrameSource(scene)
+    prompts = load_prompts(scene / "prompts.json", source.dataset.file_paths, source.dataset.sizes_wh)
+    labels = WeightFreeSegmenter(views).segment(source, prompts)
+    assert sorted(labels) == list(range(len(source)))
+    assert all(labels[i].shape == source.image(i).shape[:2] for i in labels)
+    found = set(np.unique(np.concatenate([m.ravel() for m in labels.values()]))) - {0}
+    assert found and found <= set(prompts.ids)

@@ -17,9 +17,11 @@ from ipens_plugin.segmenters.weightfree import (
     grow_labels,
     grow_with_negatives,
     photo_error,
+    positive_click_colours,
     refine_labels,
     segment_surfaces,
     surface_graph,
+    weight_by_click_colours,
 )
 
 RED, BLUE, GREY = (0.9, 0.1, 0.1), (0.1, 0.2, 0.9), (0.5, 0.5, 0.5)
@@ -57,6 +59,28 @@ def test_colour_cliff_cut_keeps_a_lone_target_out_of_another_colour():
     assert (grow_labels(open_graph, seed, np.array([1]), 100.0) == 1).all()
     cut = grow_labels(cut_graph, seed, np.array([1]), 100.0)
     assert (cut[left] == 1).all() and (cut[~left] == BACKGROUND).all()
+
+
+def test_click_colours_keep_a_front_off_a_colour_no_click_shows():
+    # a green leaf (x < 1) fading over a soft ramp into a dark pot: no colour step is steep
+    def colour(x: float, y: float) -> tuple:
+        t = min(max((x - 1.0) / 1.0, 0.0), 1.0)
+        return tuple(np.array([0.2, 0.6, 0.2]) * (1 - t) + np.array([0.1, 0.1, 0.1]) * t)
+
+    cloud = plane_cloud(colour)
+    graph = surface_graph(cloud, neighbours=8, max_edge=0.25, colour_weight=20.0)
+    photo = np.zeros((4, 4, 3), np.uint8)
+    photo[1, 2] = (51, 153, 51)  # the leaf's colour under the click
+    prompts = PromptSet(targets=(TargetPrompts(1, "leaf", (FramePrompt(0, np.array([[2, 1]], np.float32), np.array([1])),)),))
+    clicks = positive_click_colours(prompts, [photo])
+    np.testing.assert_allclose(clicks, [[0.2, 0.6, 0.2]])
+    seed = np.array([node_at(cloud, 0.2, 0.5)])
+    pot = cloud.points[:, 0] >= 2.0
+    plain = grow_labels(graph, seed, np.array([1]), max_cost=20.0)
+    assert (plain[pot] == 1).all()  # the ramp lets the leaf flood the pot
+    weighted = grow_labels(weight_by_click_colours(graph, cloud.colours, clicks, 40.0), seed, np.array([1]), max_cost=20.0)
+    leaf = cloud.points[:, 0] < 1.0
+    assert (weighted[leaf] == 1).all() and (weighted[pot] == BACKGROUND).all()
 
 
 def test_per_seed_cost_limits():

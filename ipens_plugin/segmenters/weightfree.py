@@ -3,14 +3,18 @@
 SAM2 carries masks through a video with a learned memory. Here the trained radiance
 field plays that role: it knows the 3D surface behind every pixel of every frame.
 
-1. Surface: every frame is rendered once; each opaque pixel's median-depth point (dataset
-   frame), inside the plant's box slid along its ray to where the photos agree
-   (`depth_refinement.py`), joins a surface cloud, voxel-averaged, with the photo's colour.
+1. Surface: every frame is rendered once, counting only what the field puts inside the
+   plant's box (`box_depth.py`: a thin organ in front of the booth gets its own depth, not
+   the wall's); each pixel's median-depth point (dataset frame), slid along its ray to where
+   the photos agree (`depth_refinement.py`), joins a surface cloud, voxel-averaged, with the
+   photo's colour, when its in-box opacity reaches `min_cloud_opacity`.
 2. Seeds: each click of each target is lifted to the surface point under it.
 3. Growth: all targets grow at once over a k-nearest-neighbour graph of the surface by
    multi-source Dijkstra; an edge costs its length times exp(colour_weight * colour step),
    and edges whose colour step exceeds `max_colour_step` are cut, so fronts cross colour
-   edges (grain to branch, leaf to wall) reluctantly or not at all. Every surface point
+   edges (grain to branch, leaf to wall) reluctantly or not at all. Edges into a colour
+   that no positive click shows cost more again (exp(click_colour_weight * distance to the
+   nearest click colour)), so a leaf's front does not flood the pot or the soil. Every surface point
    goes to the target whose seeds reach it cheapest, within that target's cost limit
    (`max_cost_cm`, or the class's entry of `class_max_cost_cm`).
 4. Negative clicks: a negative click of target A that A's front reached becomes a
@@ -63,14 +67,19 @@ class WeightFreeConfig:
     """How much a colour step (RGB in [0, 1], Euclidean) multiplies an edge's cost: exp(w * step)."""
     max_colour_step: float = 10.0
     """Edges whose colour step exceeds this are cut (RGB distance in [0, 1] units; >= 1.8 cuts none)."""
+    click_colour_weight: float = 40.0
+    """Edges into a point whose colour is far from every positive click's photo colour cost
+    exp(w * that RGB distance) times more (0 = off)."""
     max_cost_cm: float = 80.0
     """Surface points farther (in cost, cm) from every seed stay background."""
     class_max_cost_cm: Tuple[Tuple[str, float], ...] = ()
     """Per-class cost limits (cm) that replace `max_cost_cm` for targets of that label, e.g. (("grain", 2.0),)."""
     negative_rounds: int = 3
     """At most this many growths with background seeds from negative clicks that their own target reached."""
-    min_opacity: float = 0.5
-    """Pixels whose rendered opacity is below this are not surface."""
+    min_opacity: float = 0.3
+    """Pixels whose rendered opacity (inside the plant's box) is below this get no label."""
+    min_cloud_opacity: float = 0.1
+    """Pixels at least this opaque join the surface cloud and seed clicks: faint thin organs still get a node."""
     carry_tolerance_voxels: float = 2.5
     """A pixel takes the label of the nearest cloud point within this many voxels."""
     refine_radius_px: int = 0
@@ -82,8 +91,8 @@ class WeightFreeConfig:
     refine_iterations: int = 2
     """Rounds of refinement (a label moves at most `refine_radius_px` per round)."""
     refine_depth: bool = True
-    """Slide the field's surface points inside the plant's box along their rays to where the photos agree
-    (`depth_refinement.py`) before building the surface cloud."""
+    """Slide the field's surface points along their rays to where the photos agree (`depth_refinement.py`)
+    before building the surface cloud."""
     warn_photo_error: float = 12.0
     """Warn when the field's renders differ from the photos by more than this mean absolute error (RGB 0-255)."""
 
@@ -144,6 +153,33 @@ def surface_graph(
     cost = np.maximum(lengths, 1e-9) * np.exp(colour_weight * step)
     graph = csr_matrix((cost, (rows, cols)), shape=(len(cloud.points),) * 2)
     return graph.maximum(graph.T)
+
+
+def positive_click_colours(prompts: PromptSet, images: List[np.ndarray]) -> np.ndarray:
+    """[K, 3] photo colours (RGB in [0, 1]) under every positive click and every box centre without clicks."""
+    colours = []
+    for target in prompts.targets:
+        for prompt in target.prompts:
+            image = images[prompt.frame_index]
+            points = prompt.points_px[prompt.point_labels == 1].tolist()
+            if prompt.box_px is not None and not points:
+                x0, y0, x1, y1 = prompt.box_px
+                points = [[(x0 + x1) / 2, (y0 + y1) / 2]]
+            for x, y in points:
+                row, col = min(int(y), image.shape[0] - 1), min(int(x), image.shape[1] - 1)
+                colours.append(image[row, col].astype(np.float64) / 255.0)
+    return np.asarray(colours, dtype=np.float64).reshape(-1, 3)
+
+
+def weight_by_click_colours(graph: csr_matrix, colours: np.ndarray, click_colours: np.ndarray, weight: float) -> csr_matrix:
+    """The graph with each edge's cost times exp(weight * d), d the RGB distance of its less click-like end
+    to the nearest click colour: the targets' own colours stay cheap, the pot's and the soil's do not."""
+    if weight <= 0 or len(click_colours) == 0:
+        return graph
+    distance, _ = cKDTree(click_colours).query(colours)
+    edges = graph.tocoo()
+    factor = np.exp(weight * np.maximum(distance[edges.row], distance[edges.col]))
+    return csr_matrix((edges.data * factor, (edges.row, edges.col)), shape=graph.shape)
 
 
 def grow_labels(
@@ -332,9 +368,10 @@ def segment_surfaces(
             f"(> {cfg.warn_photo_error:g}); its surface is likely wrong and the masks will be poor: train longer",
             stacklevel=2,
         )
-    cloud = build_surface_cloud(surfaces, images, voxel, cfg.min_opacity)
+    cloud = build_surface_cloud(surfaces, images, voxel, cfg.min_cloud_opacity)
     graph = surface_graph(cloud, cfg.neighbours, cfg.max_edge_voxels * voxel, cfg.colour_weight, cfg.max_colour_step)
-    positives, negatives = prompt_seeds(prompts, surfaces, cloud, cfg.min_opacity, tolerance)
+    graph = weight_by_click_colours(graph, cloud.colours, positive_click_colours(prompts, images), cfg.click_colour_weight)
+    positives, negatives = prompt_seeds(prompts, surfaces, cloud, cfg.min_cloud_opacity, tolerance)
     limit_of: Dict[int, float] = {t.id: cfg.max_cost_for(t.label) * units_per_cm_ for t in prompts.targets}
     labels = grow_with_negatives(
         graph,
@@ -371,12 +408,12 @@ class WeightFreeSegmenter(Segmenter):
 
     def segment(self, frames: FrameSource, prompts: PromptSet) -> FrameLabels:
         scale, _ = units_per_cm(self.views.frames.units)
+        box = self.views.model.object_aabb
         surfaces = [
-            self.views.render(i, self.render_stride) for i in tqdm(range(len(frames)), desc="weight-free: rendering frames")
+            self.views.render(i, self.render_stride, box_training=box)
+            for i in tqdm(range(len(frames)), desc="weight-free: rendering frames")
         ]
         if self.config.refine_depth:
-            surfaces = self.views.refine_surfaces(
-                surfaces, self.views.model.object_aabb, self.config.min_opacity, DepthRefinement.in_cm(scale)
-            )
+            surfaces = self.views.refine_surfaces(surfaces, box, self.config.min_cloud_opacity, DepthRefinement.in_cm(scale))
         images = [frames.image(i) for i in range(len(frames))]
         return segment_surfaces(surfaces, images, prompts, self.config, scale)
