@@ -12,7 +12,7 @@ Targets (issue 4):
 - speed, one run, same scene: linear >= 10x faster than SGD; 16 targets <= 1.5x the time
   of 1 target; lifting <= 2x one no-grad render pass over the same rays.
 
-    .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--skip-weightfree]
+    .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--skip-weightfree | --only-weightfree] [--skip-timing]
 """
 
 from __future__ import annotations
@@ -130,12 +130,19 @@ def print_timings(pipeline: IPENSPipeline, everything: PromptSet) -> None:
           f"(target <= 2)")
 
 
-def run_species(species: str, steps: int, skip_weightfree: bool, skip_timing: bool) -> None:
+def run_species(species: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool) -> None:
     size = dict(width=320, height=240)
     pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
     _, _, classes, _, _ = load_truth(data)
     print(f"\n{species}: {data.name}")
+    if not only_weightfree:
+        run_ground_truth_masks(pipeline, data, classes, skip_timing)
+    if not skip_weightfree:
+        run_weightfree(pipeline, data, species, size)
 
+
+def run_ground_truth_masks(pipeline: IPENSPipeline, data: Path, classes: Dict[int, str], skip_timing: bool) -> None:
+    """The masks segmenter fed ground-truth masks of every instance, then (unless skipped) the speed figures."""
     everything = prompts_for_all_instances(data, classes)
     pipeline.config.segmenter = "masks"
     pipeline.config.masks_dir = data / "gt" / "masks"
@@ -148,8 +155,9 @@ def run_species(species: str, steps: int, skip_weightfree: bool, skip_timing: bo
     if not skip_timing:
         print_timings(pipeline, everything)
 
-    if skip_weightfree:
-        return
+
+def run_weightfree(pipeline: IPENSPipeline, data: Path, species: str, size: Dict[str, int]) -> None:
+    """The weight-free segmenter from the scene's recorded prompts, lifted and exported."""
     frames_meta = json.loads((data / "transforms.json").read_text())["frames"]
     sizes = [(size["width"], size["height"])] * len(frames_meta)
     prompts = load_prompts(data / "prompts.json", [f["file_path"] for f in frames_meta], sizes)
@@ -169,11 +177,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--species", nargs="+", default=["rice", "wheat"])
-    parser.add_argument("--skip-weightfree", action="store_true")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--skip-weightfree", action="store_true")
+    group.add_argument("--only-weightfree", action="store_true", help="skip the ground-truth-mask rows and the timings")
     parser.add_argument("--skip-timing", action="store_true", help="accuracy only (the timings do not depend on it)")
     args = parser.parse_args()
     for species in args.species:
-        run_species(species, args.steps, args.skip_weightfree, args.skip_timing)
+        run_species(species, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree)
 
 
 if __name__ == "__main__":
