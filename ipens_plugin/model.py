@@ -108,9 +108,13 @@ class IPENSModel(NerfactoModel):
 
     def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
         """Keep the weights nerfacto renders with, so masks and box depths reuse them instead of a second pass."""
-        wants_masks = self.mask_outputs and not self.mask_grid.is_empty
-        if not self.training and (wants_masks or self.surface_box is not None):
+        if not self.training and (self._renders_masks or self.surface_box is not None):
             self._captured = (kwargs["weights"], kwargs["ray_samples"])
+
+    @property
+    def _renders_masks(self) -> bool:
+        """Whether eval renders add the per-target masks: the grid is filled and mask outputs are on."""
+        return self.mask_outputs and not self.mask_grid.is_empty
 
     @torch.no_grad()
     def sample_weights(self, ray_bundle: RayBundle) -> Tuple[Tensor, Tensor]:
@@ -129,7 +133,7 @@ class IPENSModel(NerfactoModel):
         weights, ray_samples = self._captured
         self._captured = None
         positions = ray_samples.frustums.get_positions()
-        if self.mask_outputs and not self.mask_grid.is_empty:
+        if self._renders_masks:
             masks = render_masks(self.mask_grid.scores, self.mask_grid.aabb, positions, weights[..., 0])
             outputs["ipens_masks"] = masks
             outputs["ipens_instances"] = self.instance_rgb(outputs["rgb"], masks)

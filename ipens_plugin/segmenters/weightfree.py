@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from ipens_plugin.depth_refinement import DepthRefinement
 from ipens_plugin.field_views import FieldViews, FrameSurface
-from ipens_plugin.prompts import PromptSet
+from ipens_plugin.prompts import FramePrompt, PromptSet
 from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
 from ipens_plugin.traits.preprocess import units_per_cm
 
@@ -155,19 +155,26 @@ def surface_graph(
     return graph.maximum(graph.T)
 
 
+def prompt_clicks(prompt: FramePrompt) -> List[Tuple[Tuple[float, float], bool]]:
+    """((x, y) in pixels, positive) of every click of a key-frame prompt; a box without positive
+    clicks contributes its centre as a positive click."""
+    clicks = [((float(x), float(y)), bool(label)) for (x, y), label in zip(prompt.points_px.tolist(), prompt.point_labels.tolist())]
+    if prompt.box_px is not None and not any(positive for _, positive in clicks):
+        x0, y0, x1, y1 = prompt.box_px
+        clicks.append((((x0 + x1) / 2, (y0 + y1) / 2), True))
+    return clicks
+
+
 def positive_click_colours(prompts: PromptSet, images: List[np.ndarray]) -> np.ndarray:
-    """[K, 3] photo colours (RGB in [0, 1]) under every positive click and every box centre without clicks."""
+    """[K, 3] photo colours (RGB in [0, 1]) under every positive click (`prompt_clicks`)."""
     colours = []
     for target in prompts.targets:
         for prompt in target.prompts:
             image = images[prompt.frame_index]
-            points = prompt.points_px[prompt.point_labels == 1].tolist()
-            if prompt.box_px is not None and not points:
-                x0, y0, x1, y1 = prompt.box_px
-                points = [[(x0 + x1) / 2, (y0 + y1) / 2]]
-            for x, y in points:
-                row, col = min(int(y), image.shape[0] - 1), min(int(x), image.shape[1] - 1)
-                colours.append(image[row, col].astype(np.float64) / 255.0)
+            for (x, y), positive in prompt_clicks(prompt):
+                if positive:
+                    row, col = min(int(y), image.shape[0] - 1), min(int(x), image.shape[1] - 1)
+                    colours.append(image[row, col].astype(np.float64) / 255.0)
     return np.asarray(colours, dtype=np.float64).reshape(-1, 3)
 
 
@@ -329,11 +336,7 @@ def prompt_seeds(
     for target in prompts.targets:
         for prompt in target.prompts:
             surface = surfaces[prompt.frame_index]
-            clicks = list(zip(prompt.points_px.tolist(), prompt.point_labels.tolist()))
-            if prompt.box_px is not None and not (prompt.point_labels == 1).any():
-                x0, y0, x1, y1 = prompt.box_px
-                clicks.append(([(x0 + x1) / 2, (y0 + y1) / 2], 1))
-            for (x, y), positive in clicks:
+            for (x, y), positive in prompt_clicks(prompt):
                 row = min(int(y) // surface.stride, surface.accumulation.shape[0] - 1)
                 col = min(int(x) // surface.stride, surface.accumulation.shape[1] - 1)
                 if surface.accumulation[row, col] < min_opacity:
