@@ -21,6 +21,15 @@ The weight-free settings were tuned on seed 1; report on other seeds.
     .venv/bin/python benchmarks/bench_segmenters.py [--seeds 0 2] [--species rice wheat] [--steps 3000]
         [--render-stride 1] [--size rice=640x480] [--picture]
     .venv/bin/python benchmarks/bench_segmenters.py --oracle ...   # weight-free steps on ray-cast depth, no field
+    .venv/bin/python benchmarks/bench_segmenters.py --field-ceiling ...   # best any field-carried mask can do
+
+`--field-ceiling` bounds every segmenter that decides pixels through the field: the
+ground-truth masks of every instance are lifted into the grid (the `masks` segmenter,
+`bench_lifting.py`'s 3D rows), and the grid is rendered back into every frame through
+the field's own weights. Its per-frame IoU is what a perfect 3D labelling scores once the
+field's rendering of thin organs decides the pixels; a second row keeps exactly the true
+foreground pixels and gives each the nearest rendered label (perfect boundaries, the
+field's identities).
 """
 
 from __future__ import annotations
@@ -40,6 +49,9 @@ from ipens_plugin.compat import flush_denormals  # noqa: E402
 flush_denormals()  # before torch's first parallel operation (renders slow down ~10x otherwise)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trained_scene import scene, trained_pipeline  # noqa: E402
+from bench_lifting import prompts_for_all_instances  # noqa: E402
+
+from ipens_plugin.evaluate import load_truth  # noqa: E402
 
 from ipens_plugin.field_views import FrameSurface  # noqa: E402
 
@@ -198,6 +210,60 @@ def run_oracle(species: str, seed: int, frames: int, config: WeightFreeConfig) -
                [("weightfree steps 2-6", per_frame_ious(labels, gt, prompts), per_frame)])
 
 
+def rendered_grid_labels(pipeline, frame_index: int, min_opacity: float) -> np.ndarray:
+    """[H, W] target ids of the lifted grid rendered into one frame (0 where no score passes or the
+    field puts less than `min_opacity` inside the plant's box)."""
+    model = pipeline.model
+    camera = pipeline.views.cameras[frame_index : frame_index + 1].to(model.device)
+    bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
+    model.eval()
+    model.surface_box = model.object_aabb
+    try:
+        outputs = model.get_outputs_for_camera_ray_bundle(bundle)
+    finally:
+        model.surface_box = None
+    scores = outputs["ipens_masks"]
+    best, channel = scores.max(dim=-1)
+    ids = np.array([0] + list(model.mask_grid.target_ids))
+    keep = (best > pipeline.config.model.mask_score_threshold) & (outputs["box_accumulation"][..., 0] >= min_opacity)
+    return np.where(keep.cpu().numpy(), ids[(channel + 1).cpu().numpy()], 0)
+
+
+def nearest_label_within(labels: np.ndarray, foreground: np.ndarray) -> np.ndarray:
+    """Each foreground pixel takes the label of the nearest labelled pixel; the rest get 0."""
+    from scipy.ndimage import distance_transform_edt
+
+    if not (labels > 0).any():
+        return np.zeros_like(labels)
+    _, (rows, cols) = distance_transform_edt(labels == 0, return_indices=True)
+    return np.where(foreground, labels[rows, cols], 0)
+
+
+def run_field_ceiling(species: str, seed: int, frames: int, steps: int) -> None:
+    width, height = SIZES[species]
+    pipeline, data = trained_pipeline(species, steps=steps, seed=seed, frames=frames, width=width, height=height)
+    source = DatasetFrameSource(data)
+    dataset = source.dataset
+    prompts = load_prompts(data / "prompts.json", dataset.file_paths, dataset.sizes_wh)
+    gt = gt_masks(data, len(dataset), dataset.file_paths)
+    _, _, classes, _, _ = load_truth(data)
+    pipeline.config.segmenter = "masks"
+    pipeline.config.masks_dir = data / "gt" / "masks"
+    pipeline.config.lifting = "linear"
+    pipeline.segment_and_lift(prompts_for_all_instances(data, classes))
+    start = time.perf_counter()
+    rendered = {i: rendered_grid_labels(pipeline, i, WeightFreeConfig().min_opacity) for i in range(len(dataset))}
+    per_frame = (time.perf_counter() - start) / len(dataset)
+    ids = prompts.ids
+    snapped = {i: nearest_label_within(rendered[i], np.isin(gt[i], ids)) for i in rendered}
+    print_rows(
+        f"{species} seed {seed}, {len(dataset)} frames at {width}x{height}, field {steps} steps: ground-truth masks "
+        "lifted, then rendered back through the field (a ceiling, not a segmenter)",
+        [("GT grid rendered", per_frame_ious(rendered, gt, prompts), per_frame),
+         ("+ true foreground", per_frame_ious(snapped, gt, prompts), per_frame)],
+    )
+
+
 def picture(path: Path, scenes) -> None:
     """A few frames of each scene: photo, weight-free masks over it, ground truth over it."""
     import matplotlib
@@ -243,6 +309,7 @@ def main() -> None:
     parser.add_argument("--size", action="append", default=[], metavar="SPECIES=WxH", help="e.g. rice=320x240")
     parser.add_argument("--picture", action="store_true", help="write docs/images/masks_over_frames.png")
     parser.add_argument("--oracle", action="store_true", help="only the weight-free steps on ray-cast (perfect) depth, no field")
+    parser.add_argument("--field-ceiling", action="store_true", help="only the ground-truth grid rendered back through the field")
     args = parser.parse_args()
     for item in args.size:
         species, size = item.split("=")
@@ -252,6 +319,11 @@ def main() -> None:
         for species in args.species:
             for seed in args.seeds:
                 run_oracle(species, seed, args.frames, WeightFreeConfig())
+        return
+    if args.field_ceiling:
+        for species in args.species:
+            for seed in args.seeds:
+                run_field_ceiling(species, seed, args.frames, args.steps)
         return
     sam2_reason = find_sam2()
     if sam2_reason:
