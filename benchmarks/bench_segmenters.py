@@ -54,6 +54,7 @@ from bench_lifting import prompts_for_all_instances  # noqa: E402
 from ipens_plugin.evaluate import load_truth  # noqa: E402
 
 from ipens_plugin.field_views import FrameSurface  # noqa: E402
+from ipens_plugin.lifting import assign_instances  # noqa: E402
 
 from ipens_plugin.prompts import PromptSet, load_prompts  # noqa: E402
 from ipens_plugin.residual import ResidualConfig  # noqa: E402
@@ -70,6 +71,14 @@ MIN_PX = 20
 
 def gt_masks(data: Path, n_frames: int, file_paths: List[str]) -> List[np.ndarray]:
     return [read_label_png(data / "gt" / "masks" / f"{Path(file_paths[i]).stem}.png") for i in range(n_frames)]
+
+
+def scene_inputs(data: Path) -> Tuple[DatasetFrameSource, PromptSet, List[np.ndarray]]:
+    """A generated scene's frames, its recorded prompts and its ground-truth label images."""
+    source = DatasetFrameSource(data)
+    dataset = source.dataset
+    prompts = load_prompts(data / "prompts.json", dataset.file_paths, dataset.sizes_wh)
+    return source, prompts, gt_masks(data, len(dataset), dataset.file_paths)
 
 
 def per_frame_ious(labels: FrameLabels, gt: List[np.ndarray], prompts: PromptSet) -> Dict[str, List[Tuple[float, int]]]:
@@ -124,10 +133,8 @@ def find_sam2() -> Optional[str]:
 def run_scene(species: str, seed: int, frames: int, sam2_reason: Optional[str], steps: int, render_stride: int):
     width, height = SIZES[species]
     pipeline, data = trained_pipeline(species, steps=steps, seed=seed, frames=frames, width=width, height=height)
-    source = DatasetFrameSource(data)
+    source, prompts, gt = scene_inputs(data)
     dataset = source.dataset
-    prompts = load_prompts(data / "prompts.json", dataset.file_paths, dataset.sizes_wh)
-    gt = gt_masks(data, len(dataset), dataset.file_paths)
     instances = json.loads((data / "gt" / "instances.json").read_text())["instances"]
     visible = {int(k) for m in gt for k in np.unique(m) if k}
     prompted = set(prompts.ids)
@@ -193,10 +200,8 @@ def oracle_surfaces(species: str, seed: int, frames: int, width: int, height: in
 def run_oracle(species: str, seed: int, frames: int, config: WeightFreeConfig) -> None:
     width, height = SIZES[species]
     data = scene(species, seed=seed, frames=frames, width=width, height=height)
-    source = DatasetFrameSource(data)
+    source, prompts, gt = scene_inputs(data)
     dataset = source.dataset
-    prompts = load_prompts(data / "prompts.json", dataset.file_paths, dataset.sizes_wh)
-    gt = gt_masks(data, len(dataset), dataset.file_paths)
     surfaces = oracle_surfaces(species, seed, frames, width, height)
     images = [source.image(i) for i in range(len(dataset))]
     start = time.perf_counter()
@@ -223,10 +228,10 @@ def rendered_grid_labels(pipeline, frame_index: int, min_opacity: float) -> np.n
     finally:
         model.surface_box = None
     scores = outputs["ipens_masks"]
-    best, channel = scores.max(dim=-1)
+    channel, _ = assign_instances(scores.reshape(-1, scores.shape[-1]), pipeline.config.model.mask_score_threshold)
     ids = np.array([0] + list(model.mask_grid.target_ids))
-    keep = (best > pipeline.config.model.mask_score_threshold) & (outputs["box_accumulation"][..., 0] >= min_opacity)
-    return np.where(keep.cpu().numpy(), ids[(channel + 1).cpu().numpy()], 0)
+    opaque = (outputs["box_accumulation"][..., 0] >= min_opacity).cpu().numpy()
+    return np.where(opaque, ids[channel.cpu().numpy().reshape(opaque.shape)], 0)
 
 
 def nearest_label_within(labels: np.ndarray, foreground: np.ndarray) -> np.ndarray:
@@ -242,10 +247,8 @@ def nearest_label_within(labels: np.ndarray, foreground: np.ndarray) -> np.ndarr
 def run_field_ceiling(species: str, seed: int, frames: int, steps: int) -> None:
     width, height = SIZES[species]
     pipeline, data = trained_pipeline(species, steps=steps, seed=seed, frames=frames, width=width, height=height)
-    source = DatasetFrameSource(data)
+    source, prompts, gt = scene_inputs(data)
     dataset = source.dataset
-    prompts = load_prompts(data / "prompts.json", dataset.file_paths, dataset.sizes_wh)
-    gt = gt_masks(data, len(dataset), dataset.file_paths)
     _, _, classes, _, _ = load_truth(data)
     pipeline.config.segmenter = "masks"
     pipeline.config.masks_dir = data / "gt" / "masks"

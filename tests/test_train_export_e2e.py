@@ -124,7 +124,6 @@ def test_ns_export_instances_and_traits(trained):
     assert {int(r["id"]) for r in rows} <= {t["id"] for t in meta["targets"]}
 
 
-
 _BOX_RENDER_CHECK = """
 import json, sys
 import numpy as np
