@@ -34,8 +34,6 @@ def train_field(data: Path, steps: int, **model_overrides) -> Tuple[Path, float]
     config = ipens_lite_trainer_config()
     config.pipeline.datamanager.data = data
     config.max_num_iterations = steps
-    for name in ("fields", "proposal_networks"):
-        config.optimizers[name]["scheduler"].max_steps = steps
     for key, value in model_overrides.items():
         setattr(config.pipeline.model, key, value)
     config.vis = "tensorboard"

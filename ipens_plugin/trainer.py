@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Type
+from typing import Dict, Sequence, Tuple, Type
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
@@ -32,6 +32,24 @@ class IPENSTrainerConfig(TrainerConfig):
     """TrainerConfig whose trainer lifts the masks when the field is trained."""
 
     _target: Type = field(default_factory=lambda: IPENSTrainer)
+    schedules_follow_iterations: Tuple[str, ...] = ()
+    """Optimizer groups whose learning-rate schedule ends at `max_num_iterations`, so that
+    `--max-num-iterations` lengthens the whole decay instead of adding steps at its final rate."""
+
+
+def end_schedules_at(optimizers: Dict[str, dict], groups: Sequence[str], steps: int) -> None:
+    """Set the scheduler of each named optimizer group to finish its decay at `steps` (in place).
+
+    Only schedulers with a `max_steps` can follow; naming another is a configuration error.
+    """
+    for group in groups:
+        if group not in optimizers:
+            raise ValueError(f"IPENS: schedules_follow_iterations names {group!r}, not an optimizer group "
+                             f"({sorted(optimizers)})")
+        scheduler = optimizers[group]["scheduler"]
+        if scheduler is None or not hasattr(scheduler, "max_steps"):
+            raise ValueError(f"IPENS: the {group!r} optimizer's scheduler has no max_steps to follow the run's length")
+        scheduler.max_steps = steps
 
 
 class IPENSTrainer(Trainer):
@@ -41,6 +59,7 @@ class IPENSTrainer(Trainer):
     pipeline: IPENSPipeline
 
     def setup(self, test_mode: str = "val") -> None:
+        end_schedules_at(self.config.optimizers, self.config.schedules_follow_iterations, self.config.max_num_iterations)
         super().setup(test_mode=test_mode)
         self.callbacks.append(
             TrainingCallback(

@@ -79,6 +79,7 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
         steps_per_eval_all_images=1_000_000,
         steps_per_save=1000,
         max_num_iterations=LITE_STEPS,
+        schedules_follow_iterations=("fields", "proposal_networks"),
         mixed_precision=False,
         machine=MachineConfig(device_type=default_device_type()),
         pipeline=IPENSPipelineConfig(

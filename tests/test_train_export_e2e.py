@@ -66,6 +66,18 @@ def test_training_lifts_and_saves_the_grid(trained):
     assert float(scores.float().max()) > 0
 
 
+def test_lite_learning_rate_decay_ends_with_the_run(trained):
+    """--max-num-iterations 300 on ipens-lite: the field's rate reaches its final value at 300, not at 3000."""
+    _, _, _, _, config = trained
+    from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
+
+    optimizers = ipens_lite_trainer_config().optimizers
+    schedulers = _checkpoint(config)["schedulers"]
+    for group in ("fields", "proposal_networks"):
+        lr_final = optimizers[group]["scheduler"].lr_final
+        assert schedulers[group]["_last_lr"][0] == pytest.approx(lr_final, rel=0.05)
+
+
 def test_load_dir_only_lifts(trained):
     root, scene, common, _, config = trained
     again = _run(
