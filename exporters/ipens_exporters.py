@@ -46,12 +46,16 @@ class IPENSExporter:
     """Spacing of the searched depths, in cm."""
     refine_views: int = REFINE_VIEWS
     """Neighbouring frames (within 60 degrees of viewing direction) each point is compared with."""
+    refine_min_gain: float = 0.0
+    """A point moves only where the photos agree at least this fraction better than at its rendered depth;
+    0.3 suits fields trained 10000 steps or more, whose organ depths are already right (docs/how-it-works.md)."""
 
     def collect(self, pipeline: IPENSPipeline) -> InstancePoints:
         """The labelled points of a lifted pipeline, with this exporter's settings."""
         per_cm, _ = units_per_cm(pipeline.views.frames.units)
         refinement = (
-            DepthRefinement.in_cm(per_cm, self.refine_search_cm, self.refine_step_cm, self.refine_views)
+            DepthRefinement.in_cm(per_cm, self.refine_search_cm, self.refine_step_cm, self.refine_views,
+                                  self.refine_min_gain)
             if self.refine_depth else None
         )
         return collect_instance_points(

@@ -45,12 +45,14 @@ class DepthRefinement:
     step: float
     neighbour_count: int = REFINE_VIEWS
     max_angle_deg: float = 60.0
+    min_gain: float = 0.0
+    """A point moves only where its best cost is below (1 - min_gain) times the cost at its rendered depth."""
 
     @classmethod
     def in_cm(cls, per_cm: float, search_cm: float = REFINE_SEARCH_CM, step_cm: float = REFINE_STEP_CM,
-              neighbour_count: int = REFINE_VIEWS) -> "DepthRefinement":
+              neighbour_count: int = REFINE_VIEWS, min_gain: float = 0.0) -> "DepthRefinement":
         """Settings given in cm, for a dataset with `per_cm` units per cm."""
-        return cls(search_cm * per_cm, step_cm * per_cm, neighbour_count)
+        return cls(search_cm * per_cm, step_cm * per_cm, neighbour_count, min_gain=min_gain)
 
 
 def neighbour_frames(c2w: np.ndarray, frame: int, count: int, max_angle_deg: float, min_angle_deg: float = 3.0) -> List[int]:
@@ -98,6 +100,7 @@ def refine_points_along_rays(
     step: float,
     patch_radius_px: int = 1,
     chunk: int = 2048,
+    min_gain: float = 0.0,
 ) -> np.ndarray:
     """[M, 3] refined copies of frame `frame`'s surface points [M, 3] (dataset frame and units).
 
@@ -109,14 +112,19 @@ def refine_points_along_rays(
         neighbours: frames to compare with (see `neighbour_frames`); points stay where they
             are when fewer than two neighbours see them.
         search, step: half-width of the searched depth interval and its spacing, dataset units.
+        min_gain: a point moves only where the best candidate's cost is below (1 - min_gain)
+            times the cost at its rendered depth (0: always to the best candidate).
     """
     if step <= 0 or search <= 0:
         raise ValueError(f"depth refinement: search and step must be positive (got {search}, {step})")
+    if not 0.0 <= min_gain < 1.0:
+        raise ValueError(f"depth refinement: min_gain must be in [0, 1) (got {min_gain})")
     if len(points) == 0 or len(neighbours) < 2:
         return np.asarray(points, dtype=np.float64).copy()
     c2w = np.asarray(c2w, dtype=np.float64)
     intrinsics = np.asarray(intrinsics, dtype=np.float64)
     offsets = torch.arange(-search, search + 0.5 * step, step, dtype=torch.float64)
+    zero_offset = int(offsets.abs().argmin())
     side = torch.arange(-patch_radius_px, patch_radius_px + 1, dtype=torch.float64)
     patch = torch.stack(torch.meshgrid(side, side, indexing="xy"), dim=-1).reshape(-1, 2)
     centre = len(patch) // 2
@@ -156,8 +164,10 @@ def refine_points_along_rays(
         ranked = torch.sort(torch.nan_to_num(cost, nan=float("inf")), dim=-1).values
         mean_best = ranked.cumsum(-1).gather(-1, (best_half - 1)[:, None, None].expand(-1, cost.shape[1], 1))[..., 0]
         mean_best = torch.where(views_seeing >= 2, mean_best / best_half[:, None], float("inf"))
-        movable = torch.isfinite(mean_best).any(dim=1)
-        shift = torch.where(movable, offsets[mean_best.argmin(dim=1)], torch.zeros(len(p), dtype=torch.float64))
+        best_cost, best_index = mean_best.min(dim=1)
+        rendered_cost = mean_best[:, zero_offset]
+        movable = torch.isfinite(best_cost) & ~(best_cost >= (1.0 - min_gain) * rendered_cost)
+        shift = torch.where(movable, offsets[best_index], torch.zeros(len(p), dtype=torch.float64))
         direction = rays_cam[:, centre] @ rotation.T
         direction = direction / direction.norm(dim=-1, keepdim=True)
         refined.append((p + direction * shift[:, None]).numpy())
@@ -175,6 +185,7 @@ def refine_frames(
     step: float,
     neighbour_count: int = 12,
     max_angle_deg: float = 60.0,
+    min_gain: float = 0.0,
 ) -> List[np.ndarray]:
     """`refine_points_along_rays` for the surface points of every frame (index = frame), each against its neighbours."""
     refined = []
@@ -183,7 +194,7 @@ def refine_frames(
         refined.append(
             refine_points_along_rays(
                 points_per_frame[frame], frame, c2w, intrinsics, images, z_depth_maps, depth_map_stride,
-                neighbours, search, step,
+                neighbours, search, step, min_gain=min_gain,
             )
         )
     return refined

@@ -124,6 +124,7 @@ class FieldViews:
             points_per_frame, self.frames.c2w, self.frames.intrinsics, photos.image, occluder_z_depth, stride,
             search=refinement.search, step=refinement.step,
             neighbour_count=refinement.neighbour_count, max_angle_deg=refinement.max_angle_deg,
+            min_gain=refinement.min_gain,
         )
 
     def in_box(self, points_dataset: np.ndarray, aabb_training: torch.Tensor) -> np.ndarray:

@@ -124,3 +124,26 @@ def test_bad_search_settings_are_refused(plane_views):
             perturbed, reference, c2w, np.tile(INTRINSICS, (len(c2w), 1)), images.__getitem__,
             _no_occluders(len(c2w)), 1, [3, 5], search=3.0, step=0.0,
         )
+    with pytest.raises(ValueError, match="min_gain"):
+        refine_points_along_rays(
+            perturbed, reference, c2w, np.tile(INTRINSICS, (len(c2w), 1)), images.__getitem__,
+            _no_occluders(len(c2w)), 1, [3, 5], search=3.0, step=0.1, min_gain=1.0,
+        )
+
+
+def test_min_gain_keeps_points_on_the_surface_and_still_moves_wrong_ones(plane_views):
+    """With min_gain, a point moves only for a clearly better photo match: nearly all true points stay
+    exactly where they are (without it, many step to a neighbouring candidate), points centimetres off
+    still come back."""
+    c2w, images, reference, truth, perturbed = plane_views
+    arguments = (
+        reference, c2w, np.tile(INTRINSICS, (len(c2w), 1)), images.__getitem__, _no_occluders(len(c2w)), 1,
+        neighbour_frames(c2w, reference, count=8, max_angle_deg=60),
+    )
+    stayed = {
+        gain: (refine_points_along_rays(truth, *arguments, search=3.0, step=0.1, min_gain=gain) == truth).all(axis=1).mean()
+        for gain in (0.0, 0.3)
+    }
+    assert stayed[0.3] > 0.98 and stayed[0.0] < 0.9, stayed
+    refined = refine_points_along_rays(perturbed, *arguments, search=3.0, step=0.1, min_gain=0.3)
+    assert (np.linalg.norm(refined - truth, axis=1) < 0.5).mean() >= 0.9

@@ -127,6 +127,12 @@ def test_ns_export_instances_and_traits(trained):
     rendered = read_labelled_cloud(unrefined / "instances.ply").points
     moved = cKDTree(rendered).query(cloud.points)[0]
     assert (moved > 0.05).mean() > 0.1 and len(rendered) > 50
+    # with --refine-min-gain a point moves only for a clearly better photo match: more stay put
+    hesitant = root / "export-min-gain"
+    _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(hesitant),
+          "--refine-min-gain", "0.3"], root)
+    moved_hesitant = cKDTree(rendered).query(read_labelled_cloud(hesitant / "instances.ply").points)[0]
+    assert (moved_hesitant <= 1e-3).mean() > (moved <= 1e-3).mean()
 
     traits_out = root / "traits"
     _run(["ipens-export", "ipens-traits", "--load-config", str(config), "--output-dir", str(traits_out)], root)
