@@ -13,6 +13,7 @@ Targets (issue 4):
   of 1 target; lifting <= 2x one no-grad render pass over the same rays.
 
     .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--skip-weightfree | --only-weightfree] [--skip-timing]
+        [--refine-min-gain 0.3]
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -62,10 +63,11 @@ def prompts_for_all_instances(data: Path, classes: Dict[int, str]) -> PromptSet:
     return PromptSet(targets=tuple(targets))
 
 
-def scores_3d(pipeline: IPENSPipeline, data: Path, refine_depth: bool = True) -> Dict[str, Dict[str, float]]:
-    """Per-class scores of the export (depth refinement on, as `ns-export ipens-instances` does by default)."""
+def scores_3d(
+    pipeline: IPENSPipeline, data: Path, refinement: Optional[DepthRefinement] = DepthRefinement.in_cm(per_cm=1.0)
+) -> Dict[str, Dict[str, float]]:
+    """Per-class scores of the export (default: `ns-export ipens-instances`'s default depth refinement; None: off)."""
     truth_points, truth_instance, classes, _, _ = load_truth(data)
-    refinement = DepthRefinement.in_cm(per_cm=1.0) if refine_depth else None
     exported = collect_instance_points(pipeline.views, pipeline.model.mask_grid, stride=2, refinement=refinement)
     truth_at_points = transfer_labels(exported.points, truth_points, truth_instance, tol=0.5)
     ids = sorted(set(pipeline.model.mask_grid.target_ids))
@@ -130,18 +132,22 @@ def print_timings(pipeline: IPENSPipeline, everything: PromptSet) -> None:
           f"(target <= 2)")
 
 
-def run_species(species: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool) -> None:
+def run_species(
+    species: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool, refine_min_gain: float
+) -> None:
     size = dict(width=320, height=240)
     pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
     _, _, classes, _, _ = load_truth(data)
     print(f"\n{species}: {data.name}")
     if not only_weightfree:
-        run_ground_truth_masks(pipeline, data, classes, skip_timing)
+        run_ground_truth_masks(pipeline, data, classes, skip_timing, refine_min_gain)
     if not skip_weightfree:
         run_weightfree(pipeline, data, species, size)
 
 
-def run_ground_truth_masks(pipeline: IPENSPipeline, data: Path, classes: Dict[int, str], skip_timing: bool) -> None:
+def run_ground_truth_masks(
+    pipeline: IPENSPipeline, data: Path, classes: Dict[int, str], skip_timing: bool, refine_min_gain: float = 0.0
+) -> None:
     """The masks segmenter fed ground-truth masks of every instance, then (unless skipped) the speed figures."""
     everything = prompts_for_all_instances(data, classes)
     pipeline.config.segmenter = "masks"
@@ -149,8 +155,11 @@ def run_ground_truth_masks(pipeline: IPENSPipeline, data: Path, classes: Dict[in
     pipeline.segment_and_lift(everything)
     goals = {"leaf": 0.85, "stem": 0.85, "panicle": 0.85, "grain": 0.60}
     print_scores("masks segmenter fed ground-truth masks, export without depth refinement",
-                 scores_3d(pipeline, data, refine_depth=False), goals)
+                 scores_3d(pipeline, data, refinement=None), goals)
     print_scores("masks segmenter fed ground-truth masks", scores_3d(pipeline, data), goals)
+    if refine_min_gain:
+        print_scores(f"masks segmenter fed ground-truth masks, export with --refine-min-gain {refine_min_gain:g}",
+                     scores_3d(pipeline, data, DepthRefinement.in_cm(per_cm=1.0, min_gain=refine_min_gain)), goals)
 
     if not skip_timing:
         print_timings(pipeline, everything)
@@ -181,9 +190,11 @@ def main() -> None:
     group.add_argument("--skip-weightfree", action="store_true")
     group.add_argument("--only-weightfree", action="store_true", help="skip the ground-truth-mask rows and the timings")
     parser.add_argument("--skip-timing", action="store_true", help="accuracy only (the timings do not depend on it)")
+    parser.add_argument("--refine-min-gain", type=float, default=0.0,
+                        help="also score the ground-truth-mask export refined with this min_gain (0: no extra row)")
     args = parser.parse_args()
     for species in args.species:
-        run_species(species, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree)
+        run_species(species, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree, args.refine_min_gain)
 
 
 if __name__ == "__main__":

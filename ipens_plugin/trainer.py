@@ -33,14 +33,16 @@ class IPENSTrainerConfig(TrainerConfig):
 
     _target: Type = field(default_factory=lambda: IPENSTrainer)
     schedules_follow_iterations: Tuple[str, ...] = ()
-    """Optimizer groups whose learning-rate schedule ends at `max_num_iterations`, so that
-    `--max-num-iterations` lengthens the whole decay instead of adding steps at its final rate."""
+    """Optimizer groups whose learning-rate decay is stretched to a `max_num_iterations` longer than
+    the preset's, so that a longer run is a longer schedule instead of extra steps at the final rate."""
 
 
-def end_schedules_at(optimizers: Dict[str, dict], groups: Sequence[str], steps: int) -> None:
-    """Set the scheduler of each named optimizer group to finish its decay at `steps` (in place).
+def extend_schedules_to(optimizers: Dict[str, dict], groups: Sequence[str], steps: int) -> None:
+    """Make the scheduler of each named optimizer group end its decay at `steps` if that is later (in place).
 
-    Only schedulers with a `max_steps` can follow; naming another is a configuration error.
+    Never earlier: a short run (a preview, a test) keeps the preset's rates instead of decaying
+    100x in a few hundred steps, before the field has formed. Only schedulers with a `max_steps`
+    can follow; naming another is a configuration error.
     """
     for group in groups:
         if group not in optimizers:
@@ -49,7 +51,7 @@ def end_schedules_at(optimizers: Dict[str, dict], groups: Sequence[str], steps: 
         scheduler = optimizers[group]["scheduler"]
         if scheduler is None or not hasattr(scheduler, "max_steps"):
             raise ValueError(f"IPENS: the {group!r} optimizer's scheduler has no max_steps to follow the run's length")
-        scheduler.max_steps = steps
+        scheduler.max_steps = max(scheduler.max_steps, steps)
 
 
 class IPENSTrainer(Trainer):
@@ -59,7 +61,9 @@ class IPENSTrainer(Trainer):
     pipeline: IPENSPipeline
 
     def setup(self, test_mode: str = "val") -> None:
-        end_schedules_at(self.config.optimizers, self.config.schedules_follow_iterations, self.config.max_num_iterations)
+        extend_schedules_to(
+            self.config.optimizers, self.config.schedules_follow_iterations, self.config.max_num_iterations
+        )
         super().setup(test_mode=test_mode)
         self.callbacks.append(
             TrainingCallback(

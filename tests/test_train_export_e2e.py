@@ -66,16 +66,18 @@ def test_training_lifts_and_saves_the_grid(trained):
     assert float(scores.float().max()) > 0
 
 
-def test_lite_learning_rate_decay_ends_with_the_run(trained):
-    """--max-num-iterations 300 on ipens-lite: the field's rate reaches its final value at 300, not at 3000."""
+def test_a_short_lite_run_keeps_the_presets_learning_rate_decay(trained):
+    """--max-num-iterations 300 is shorter than ipens-lite's 3000: the field's rate after 300 steps is
+    that of step 300 of the 3000-step decay, not already the final one."""
     _, _, _, _, config = trained
-    from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
+    from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
 
     optimizers = ipens_lite_trainer_config().optimizers
     schedulers = _checkpoint(config)["schedulers"]
     for group in ("fields", "proposal_networks"):
-        lr_final = optimizers[group]["scheduler"].lr_final
-        assert schedulers[group]["_last_lr"][0] == pytest.approx(lr_final, rel=0.05)
+        lr_init, lr_final = optimizers[group]["optimizer"].lr, optimizers[group]["scheduler"].lr_final
+        expected = lr_init * (lr_final / lr_init) ** (300 / LITE_STEPS)
+        assert schedulers[group]["_last_lr"][0] == pytest.approx(expected, rel=0.05)
 
 
 def test_load_dir_only_lifts(trained):

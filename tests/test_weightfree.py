@@ -221,3 +221,11 @@ def test_an_untrained_field_is_reported():
     prompts = PromptSet(targets=(TargetPrompts(1, "leaf", (FramePrompt(0, np.array([[1, 1]], np.float32), np.array([1])),)),))
     with pytest.warns(UserWarning, match="train longer"):
         segment_surfaces([surface], [photo], prompts, WeightFreeConfig(voxel_cm=0.1), 1.0)
+
+
+def test_a_field_that_renders_nothing_in_the_box_is_a_clear_error():
+    surface = flat_surface(np.zeros((4, 6, 3)))
+    surface.accumulation[:] = 0.0
+    prompts = PromptSet(targets=(TargetPrompts(1, "leaf", (FramePrompt(0, np.array([[1, 1]], np.float32), np.array([1])),)),))
+    with pytest.raises(ValueError, match="train longer"):
+        segment_surfaces([surface], [np.zeros((4, 6, 3), np.uint8)], prompts, WeightFreeConfig(), 1.0)

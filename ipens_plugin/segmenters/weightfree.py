@@ -120,8 +120,8 @@ def build_surface_cloud(
         opaque = (surface.accumulation >= min_opacity) & np.isfinite(surface.points_dataset).all(axis=-1)
         points.append(surface.points_dataset[opaque])
         colours.append(image[:: surface.stride, :: surface.stride][opaque].astype(np.float32) / 255.0)
-    all_points = np.concatenate(points).astype(np.float64)
-    all_colours = np.concatenate(colours)
+    all_points = np.concatenate(points).astype(np.float64).reshape(-1, 3)
+    all_colours = np.concatenate(colours).reshape(-1, 3)
     keys = np.floor(all_points / voxel).astype(np.int64)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
@@ -372,6 +372,12 @@ def segment_surfaces(
             stacklevel=2,
         )
     cloud = build_surface_cloud(surfaces, images, voxel, cfg.min_cloud_opacity)
+    if len(cloud.points) == 0:
+        raise ValueError(
+            f"weight-free: no frame renders anything inside the plant's box with opacity >= "
+            f"{cfg.min_cloud_opacity:g}, so there is no surface to grow the clicks over: the field is not "
+            f"trained enough (train longer) or the box misses the plant"
+        )
     graph = surface_graph(cloud, cfg.neighbours, cfg.max_edge_voxels * voxel, cfg.colour_weight, cfg.max_colour_step)
     graph = weight_by_click_colours(graph, cloud.colours, positive_click_colours(prompts, images), cfg.click_colour_weight)
     positives, negatives = prompt_seeds(prompts, surfaces, cloud, cfg.min_cloud_opacity, tolerance)
