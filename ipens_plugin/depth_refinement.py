@@ -166,7 +166,7 @@ def refine_points_along_rays(
         mean_best = torch.where(views_seeing >= 2, mean_best / best_half[:, None], float("inf"))
         best_cost, best_index = mean_best.min(dim=1)
         rendered_cost = mean_best[:, zero_offset]
-        movable = torch.isfinite(best_cost) & ~(best_cost >= (1.0 - min_gain) * rendered_cost)
+        movable = torch.isfinite(best_cost) & (best_cost < (1.0 - min_gain) * rendered_cost)
         shift = torch.where(movable, offsets[best_index], torch.zeros(len(p), dtype=torch.float64))
         direction = rays_cam[:, centre] @ rotation.T
         direction = direction / direction.norm(dim=-1, keepdim=True)
