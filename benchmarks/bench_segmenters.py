@@ -219,14 +219,7 @@ def rendered_grid_labels(pipeline, frame_index: int, min_opacity: float) -> np.n
     """[H, W] target ids of the lifted grid rendered into one frame (0 where no score passes or the
     field puts less than `min_opacity` inside the plant's box)."""
     model = pipeline.model
-    camera = pipeline.views.cameras[frame_index : frame_index + 1].to(model.device)
-    bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
-    model.eval()
-    model.surface_box = model.object_aabb
-    try:
-        outputs = model.get_outputs_for_camera_ray_bundle(bundle)
-    finally:
-        model.surface_box = None
+    _, outputs = pipeline.views.frame_outputs(frame_index, box_training=model.object_aabb, masks=True)
     scores = outputs["ipens_masks"]
     channel, _ = assign_instances(scores.reshape(-1, scores.shape[-1]), pipeline.config.model.mask_score_threshold)
     ids = np.array([0] + list(model.mask_grid.target_ids))

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.cameras.rays import RayBundle
 
 from ipens_plugin.coordinates import dataset_to_training_points, dataset_to_training_poses, training_to_dataset_points
 from ipens_plugin.dataset import DatasetFrames, load_dataset_frames
@@ -75,20 +76,19 @@ class FieldViews:
         return len(self.frames)
 
     @torch.no_grad()
-    def render(self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None) -> FrameSurface:
-        """Render dataset frame `frame_index`, every `stride`-th pixel in x and y.
-
-        With `box_training` ([2, 3], training frame) depth and opacity are those of what the
-        field puts inside that box (`box_depth.py`): thin organs get their own depth, not the
-        wall's behind them.
-        """
+    def frame_outputs(
+        self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None, masks: bool = False
+    ) -> Tuple[RayBundle, Dict[str, torch.Tensor]]:
+        """The ray bundle of dataset frame `frame_index` (every `stride`-th pixel) and the model's outputs
+        for it: with `box_training` ([2, 3], training frame) also `box_depth` / `box_accumulation`, with
+        `masks` also the grid's `ipens_masks`. The model's modes are restored afterwards."""
         camera = self.cameras[frame_index : frame_index + 1].to(self.model.device)
         if stride > 1:
             camera.rescale_output_resolution(1.0 / stride)
         bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
         was_training = self.model.training
         self.model.eval()
-        self.model.mask_outputs = False
+        self.model.mask_outputs = masks
         self.model.surface_box = box_training
         try:
             outputs = self.model.get_outputs_for_camera_ray_bundle(bundle)
@@ -96,6 +96,16 @@ class FieldViews:
             self.model.mask_outputs = True
             self.model.surface_box = None
             self.model.train(was_training)
+        return bundle, outputs
+
+    def render(self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None) -> FrameSurface:
+        """Render dataset frame `frame_index`, every `stride`-th pixel in x and y.
+
+        With `box_training` ([2, 3], training frame) depth and opacity are those of what the
+        field puts inside that box (`box_depth.py`): thin organs get their own depth, not the
+        wall's behind them.
+        """
+        bundle, outputs = self.frame_outputs(frame_index, stride, box_training)
         in_box = box_training is not None
         depth = outputs["box_depth" if in_box else "depth"]
         accumulation = outputs["box_accumulation" if in_box else "accumulation"]
