@@ -181,20 +181,17 @@ def refine_frames(
     images: Callable[[int], np.ndarray],
     z_depth_maps: Sequence[np.ndarray],
     depth_map_stride: int,
-    search: float,
-    step: float,
-    neighbour_count: int = 12,
-    max_angle_deg: float = 60.0,
-    min_gain: float = 0.0,
+    refinement: DepthRefinement,
 ) -> List[np.ndarray]:
-    """`refine_points_along_rays` for the surface points of every frame (index = frame), each against its neighbours."""
+    """`refine_points_along_rays` for the surface points of every frame (index = frame), each against its
+    `refinement.neighbour_count` neighbours, with `refinement`'s search settings."""
     refined = []
     for frame in tqdm(range(len(points_per_frame)), desc="refining depths"):
-        neighbours = neighbour_frames(c2w, frame, neighbour_count, max_angle_deg)
+        neighbours = neighbour_frames(c2w, frame, refinement.neighbour_count, refinement.max_angle_deg)
         refined.append(
             refine_points_along_rays(
                 points_per_frame[frame], frame, c2w, intrinsics, images, z_depth_maps, depth_map_stride,
-                neighbours, search, step, min_gain=min_gain,
+                neighbours, refinement.search, refinement.step, min_gain=refinement.min_gain,
             )
         )
     return refined

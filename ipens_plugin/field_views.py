@@ -131,10 +131,7 @@ class FieldViews:
         """
         photos = DatasetFrameSource(self.frames, cache_size=refinement.neighbour_count + 2)
         return refine_frames(
-            points_per_frame, self.frames.c2w, self.frames.intrinsics, photos.image, occluder_z_depth, stride,
-            search=refinement.search, step=refinement.step,
-            neighbour_count=refinement.neighbour_count, max_angle_deg=refinement.max_angle_deg,
-            min_gain=refinement.min_gain,
+            points_per_frame, self.frames.c2w, self.frames.intrinsics, photos.image, occluder_z_depth, stride, refinement,
         )
 
     def in_box(self, points_dataset: np.ndarray, aabb_training: torch.Tensor) -> np.ndarray:

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ipens_plugin.depth_refinement import neighbour_frames, refine_frames, refine_points_along_rays
+from ipens_plugin.depth_refinement import DepthRefinement, neighbour_frames, refine_frames, refine_points_along_rays
 from ipens_plugin.synth.scene import look_at
 
 WIDTH, HEIGHT, FOCAL = 160, 120, 150.0
@@ -96,7 +96,7 @@ def test_neighbours_that_something_hides_are_left_out(plane_views):
     refined = refine_frames(
         [perturbed if k == reference else np.zeros((0, 3)) for k in range(len(c2w))],
         c2w, np.tile(INTRINSICS, (len(c2w), 1)), photos.__getitem__, depths, 1,
-        search=3.0, step=0.1, neighbour_count=8,
+        DepthRefinement(search=3.0, step=0.1, neighbour_count=8),
     )[reference]
     assert (np.linalg.norm(refined - truth, axis=1) < 0.5).mean() > 0.95
 
