@@ -13,6 +13,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
 from ipens_plugin.plyio import read_labelled_cloud
 from ipens_plugin.synth import generate_scene
 
@@ -70,8 +71,6 @@ def test_a_short_lite_run_keeps_the_presets_learning_rate_decay(trained):
     """--max-num-iterations 300 is shorter than ipens-lite's 3000: the field's rate after 300 steps is
     that of step 300 of the 3000-step decay, not already the final one."""
     _, _, _, _, config = trained
-    from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
-
     optimizers = ipens_lite_trainer_config().optimizers
     schedulers = _checkpoint(config)["schedulers"]
     for group in ("fields", "proposal_networks"):
@@ -149,6 +148,7 @@ import json, sys
 import numpy as np
 from nerfstudio.utils.eval_utils import eval_setup
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
 from ipens_plugin.prompts import load_prompts
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.segmenters.weightfree import WeightFreeSegmenter
