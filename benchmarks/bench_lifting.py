@@ -28,14 +28,14 @@ import numpy as np
 import torch
 
 from trained_scene import trained_pipeline
-from ipens_plugin.depth_refinement import DepthRefinement
-from ipens_plugin.evaluate import load_truth
-from ipens_plugin.instance_export import collect_instance_points
-from ipens_plugin.lifting import rays_through_box
-from ipens_plugin.metrics import class_scores, instance_scores, transfer_labels
+from ipens_plugin.surface.refine import DepthRefinement
+from ipens_plugin.evaluation.evaluate import load_truth
+from ipens_plugin.surface.export import collect_instance_points
+from ipens_plugin.lifting.lift import rays_through_box
+from ipens_plugin.evaluation.metrics import class_scores, instance_scores, transfer_labels
 from ipens_plugin.pipeline import IPENSPipeline
-from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts
-from ipens_plugin.segmenters.masks import read_label_png
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts
+from ipens_plugin.formats.label_images import read_label_png
 
 PAPER_CLASSES = {"rice": ("grain", "leaf", "stem"), "wheat": ("panicle", "leaf", "stem")}
 

@@ -21,8 +21,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from trained_scene import scene, train_field
-from ipens_plugin.depth_refinement import DepthRefinement
-from ipens_plugin.instance_export import collect_surface_points, refine_surface_points
+from ipens_plugin.surface.refine import DepthRefinement
+from ipens_plugin.surface.export import collect_surface_points, refine_surface_points
 from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
 from ipens_plugin.synth.generate import read_surface_ply
 from nerfstudio.engine.optimizers import Optimizers

@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from orbit_render import render_orbit  # noqa: E402
 
-from ipens_plugin.dataset import load_dataset_frames  # noqa: E402
-from ipens_plugin.rear_frames import find_rear_frames, ssim, to_grey  # noqa: E402
+from ipens_plugin.formats.dataset import load_dataset_frames  # noqa: E402
+from ipens_plugin.prompting.rear_frames import find_rear_frames, ssim, to_grey  # noqa: E402
 
 
 def centre_deg(first: int, last: int, reference: int, n: int) -> float:

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ipens_plugin.dataset import load_dataset_frames
+from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
 from ipens_plugin.rig.geometry import compare_poses, fit_circle_3d
 from ipens_plugin.rig.process import ProcessOptions, process

@@ -51,17 +51,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trained_scene import scene, trained_pipeline  # noqa: E402
 from bench_lifting import prompts_for_all_instances  # noqa: E402
 
-from ipens_plugin.evaluate import load_truth  # noqa: E402
+from ipens_plugin.evaluation.evaluate import load_truth  # noqa: E402
 
-from ipens_plugin.field_views import FrameSurface  # noqa: E402
-from ipens_plugin.lifting import assign_instances  # noqa: E402
+from ipens_plugin.surface.frame_surface import FrameSurface  # noqa: E402
+from ipens_plugin.lifting.lift import assign_instances  # noqa: E402
 
-from ipens_plugin.prompts import PromptSet, load_prompts  # noqa: E402
-from ipens_plugin.residual import ResidualConfig  # noqa: E402
+from ipens_plugin.formats.prompts import PromptSet, load_prompts  # noqa: E402
+from ipens_plugin.segmenters.residual import ResidualConfig  # noqa: E402
 from ipens_plugin.segmenters.base import FrameLabels  # noqa: E402
 from ipens_plugin.segmenters.frames import DatasetFrameSource  # noqa: E402
-from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter, read_label_png  # noqa: E402
-from ipens_plugin.segmenters.weightfree import WeightFreeConfig, WeightFreeSegmenter, segment_surfaces  # noqa: E402
+from ipens_plugin.formats.label_images import read_label_png  # noqa: E402
+from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter  # noqa: E402
+from ipens_plugin.segmenters.weightfree.growth import WeightFreeConfig, segment_surfaces  # noqa: E402
+from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter  # noqa: E402
 
 CLASSES = ("leaf", "stem", "panicle", "grain")
 TARGETS = {"leaf": 0.70, "stem": 0.70, "panicle": 0.70, "grain": 0.40}
@@ -267,7 +269,7 @@ def picture(path: Path, scenes) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ipens_plugin.palette import instance_color
+    from ipens_plugin.formats.palette import instance_color
 
     def overlay(image: np.ndarray, label: np.ndarray, ids: List[int]) -> np.ndarray:
         out = image.astype(np.float32).copy()

@@ -18,7 +18,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
-from ipens_plugin.metrics import trait_errors
+from ipens_plugin.evaluation.metrics import trait_errors
 from ipens_plugin.synth import organs as og
 from ipens_plugin.traits.table import compute_traits
 

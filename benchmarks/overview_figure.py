@@ -18,8 +18,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from ipens_plugin.palette import instance_color  # noqa: E402
-from ipens_plugin.plyio import read_labelled_cloud  # noqa: E402
+from ipens_plugin.formats.palette import instance_color  # noqa: E402
+from ipens_plugin.formats.instances import read_labelled_cloud  # noqa: E402
 
 
 def overlay(image: np.ndarray, labels: np.ndarray) -> np.ndarray:

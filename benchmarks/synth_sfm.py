@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ipens_plugin.dataset import load_dataset_frames
+from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.synth import generate_scene
 
 

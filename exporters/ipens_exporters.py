@@ -13,13 +13,13 @@ from typing import Optional, Tuple
 from nerfstudio.utils.eval_utils import eval_setup
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from ipens_plugin.depth_refinement import REFINE_SEARCH_CM, REFINE_STEP_CM, REFINE_VIEWS, DepthRefinement
-from ipens_plugin.instance_export import InstancePoints, collect_instance_points
+from ipens_plugin.surface.refine import REFINE_SEARCH_CM, REFINE_STEP_CM, REFINE_VIEWS, DepthRefinement
+from ipens_plugin.surface.export import InstancePoints, collect_instance_points
 from ipens_plugin.pipeline import IPENSPipeline
-from ipens_plugin.plyio import write_instances
+from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.traits.cli import TraitsArgs
 from ipens_plugin.traits.cli import run as run_traits
-from ipens_plugin.traits.preprocess import units_per_cm
+from ipens_plugin.geometry.units import units_per_cm
 
 
 @dataclass

@@ -24,7 +24,7 @@ from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataPars
 from torch import Tensor
 
 from ipens_plugin.error_sampling import ErrorGuidedPixelSampler, ErrorGuidedPixelSamplerConfig
-from ipens_plugin.object_box import common_view_box
+from ipens_plugin.geometry.boxes import common_view_box
 from ipens_plugin.segmenters.base import FrameLabels
 
 NO_INFORMATION = -1
@@ -77,7 +77,7 @@ class IPENSDataManager(VanillaDataManager):
 
     def train_frame_indices(self) -> List[int]:
         """Dataset frame index (transforms.json order) of each training image, matched by file name."""
-        from ipens_plugin.dataset import load_dataset_frames
+        from ipens_plugin.formats.dataset import load_dataset_frames
 
         frames = load_dataset_frames(self.data_dir)
         by_path = {(self.data_dir / p).resolve(): i for i, p in enumerate(frames.file_paths)}

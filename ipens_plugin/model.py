@@ -22,13 +22,13 @@ from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
-from ipens_plugin.box_depth import in_box_median_depth
+from ipens_plugin.surface.box_depth import in_box_median_depth
 from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
-from ipens_plugin.lifting import assign_instances, render_masks
-from ipens_plugin.mask_grid import MaskGrid
-from ipens_plugin.palette import instance_colors
+from ipens_plugin.lifting.lift import assign_instances, render_masks
+from ipens_plugin.lifting.grid import MaskGrid
+from ipens_plugin.formats.palette import instance_colors
 
 
 @dataclass

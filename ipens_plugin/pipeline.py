@@ -19,15 +19,15 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch.cuda.amp.grad_scaler import GradScaler
 
-from ipens_plugin.coordinates import dataset_to_training_points
+from ipens_plugin.geometry.frames import dataset_to_training_points
 from ipens_plugin.datamanager import IPENSDataManagerConfig
-from ipens_plugin.dataset import load_dataset_frames
-from ipens_plugin.field_views import FieldViews
-from ipens_plugin.lifting import RayChunk, VoteAccumulator, lift_sgd, rays_through_box
-from ipens_plugin.mask_cache import MaskCache, mask_cache_key_parts
+from ipens_plugin.formats.dataset import load_dataset_frames
+from ipens_plugin.surface.views import FieldViews
+from ipens_plugin.lifting.lift import RayChunk, VoteAccumulator, lift_sgd, rays_through_box
+from ipens_plugin.segmenters.mask_cache import MaskCache, mask_cache_key_parts
 from ipens_plugin.model import IPENSModelConfig
-from ipens_plugin.prompts import PromptSet, load_prompts
-from ipens_plugin.residual import ResidualConfig, kernel_for_height
+from ipens_plugin.formats.prompts import PromptSet, load_prompts
+from ipens_plugin.segmenters.residual import ResidualConfig, kernel_for_height
 from ipens_plugin.segmenters.base import FrameLabels, Segmenter
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 
@@ -120,7 +120,7 @@ class IPENSPipeline(VanillaPipeline):
         super().__init__(config, device, test_mode, world_size, local_rank, grad_scaler)
         self.data_dir = data_dir
         self._views: Optional[FieldViews] = None
-        from ipens_plugin.viewer_panel import IPENSViewerPanel
+        from ipens_plugin.viewer.panel import IPENSViewerPanel
 
         self.viewer_panel = IPENSViewerPanel(self)  # nerfstudio's viewer finds it here (viewer_panel.py)
 
@@ -151,7 +151,7 @@ class IPENSPipeline(VanillaPipeline):
 
     def _report_rear_frames(self, step: int) -> None:
         """Tell the user where occluded targets reappear (rear frames) and which of those lack prompts."""
-        from ipens_plugin.rear_frames import find_rear_frames, rear_frames_without_prompts
+        from ipens_plugin.prompting.rear_frames import find_rear_frames, rear_frames_without_prompts
 
         frames = load_dataset_frames(self.data_dir)
         paths = [frames.image_path(i) for i in range(len(frames))]
@@ -175,7 +175,7 @@ class IPENSPipeline(VanillaPipeline):
                 working_resolution=options.working_resolution,
                 device=str(self.device),
             )
-        from ipens_plugin.segmenters.weightfree import WeightFreeSegmenter
+        from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
 
         return WeightFreeSegmenter(self.views)
 

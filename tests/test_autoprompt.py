@@ -19,10 +19,10 @@ import onnx
 import pytest
 import torch
 
-from ipens_plugin.autoprompt.cli import main as autoprompt_main
-from ipens_plugin.autoprompt.pnp_points import NEGATIVE_ANGLES_DEG, pnp_points
-from ipens_plugin.autoprompt.yolo_onnx import YoloSegModel, letterbox
-from ipens_plugin.prompts import load_prompts
+from ipens_plugin.prompting.autoprompt.cli import main as autoprompt_main
+from ipens_plugin.prompting.autoprompt.pnp_points import NEGATIVE_ANGLES_DEG, pnp_points
+from ipens_plugin.prompting.autoprompt.yolo_onnx import YoloSegModel, letterbox
+from ipens_plugin.formats.prompts import load_prompts
 
 NC = 2
 NAMES = {0: "leaf", 1: "panicle"}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ipens_plugin.box_depth import in_box_median_depth
+from ipens_plugin.surface.box_depth import in_box_median_depth
 
 BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ipens_plugin.depth_refinement import DepthRefinement, neighbour_frames, refine_frames, refine_points_along_rays
+from ipens_plugin.surface.refine import DepthRefinement, neighbour_frames, refine_frames, refine_points_along_rays
 from ipens_plugin.synth.scene import look_at
 
 WIDTH, HEIGHT, FOCAL = 160, 120, 150.0

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from ipens_plugin.lifting import (
+from ipens_plugin.lifting.lift import (
     RayChunk,
     VoteAccumulator,
     assign_instances,
@@ -12,7 +12,7 @@ from ipens_plugin.lifting import (
     rays_through_box,
     render_masks,
 )
-from ipens_plugin.mask_grid import MaskGrid, query_grid, trilinear_corners
+from ipens_plugin.lifting.grid import MaskGrid, query_grid, trilinear_corners
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 

@@ -4,10 +4,10 @@ import os
 import numpy as np
 import pytest
 
-from ipens_plugin.dataset import load_dataset_frames
-from ipens_plugin.mask_cache import MaskCache, compute_key, mask_cache_key_parts
-from ipens_plugin.prompts import parse_prompts
-from ipens_plugin.residual import ResidualConfig
+from ipens_plugin.formats.dataset import load_dataset_frames
+from ipens_plugin.segmenters.mask_cache import MaskCache, compute_key, mask_cache_key_parts
+from ipens_plugin.formats.prompts import parse_prompts
+from ipens_plugin.segmenters.residual import ResidualConfig
 from ipens_plugin.segmenters.base import Segmenter
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter

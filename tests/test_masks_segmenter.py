@@ -4,9 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
-from ipens_plugin.prompts import parse_prompts
+from ipens_plugin.formats.prompts import parse_prompts
 from ipens_plugin.segmenters.frames import DatasetFrameSource
-from ipens_plugin.segmenters.masks import MasksError, PrecomputedMasksSegmenter
+from ipens_plugin.formats.label_images import MasksError
+from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
 from segmenter_helpers import moving_discs, prompts_doc, write_dataset
 
 W, H = 48, 32

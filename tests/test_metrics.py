@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ipens_plugin.metrics import class_scores, instance_scores, point_set_scores, trait_errors
-from ipens_plugin.plyio import write_instances, write_ply_vertices
+from ipens_plugin.evaluation.metrics import class_scores, instance_scores, point_set_scores, trait_errors
+from ipens_plugin.formats.instances import write_instances, write_ply_vertices
 
 
 def test_instance_scores_by_shared_index() -> None:
@@ -100,7 +100,7 @@ def test_ipens_eval_command(tmp_path: Path) -> None:
     export = write_instances(tmp_path / "export", jitter, np.zeros((len(pts), 3), np.uint8), pred,
                              np.ones(len(pts), np.float32), [{"id": 1, "label": "leaf"}, {"id": 2, "label": "grain"}], "cm")
     out = tmp_path / "eval"
-    cmd = [sys.executable, "-m", "ipens_plugin.evaluate", str(export), str(scene), "--output", str(out), "--tol", "0.01"]
+    cmd = [sys.executable, "-m", "ipens_plugin.evaluation.evaluate", str(export), str(scene), "--output", str(out), "--tol", "0.01"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr
     assert "leaf" in res.stdout and "volume" in res.stdout
@@ -117,6 +117,6 @@ def test_ipens_eval_command(tmp_path: Path) -> None:
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "overwrite" in again.stderr
-    missing = subprocess.run([sys.executable, "-m", "ipens_plugin.evaluate", str(export), str(tmp_path / "nope"),
+    missing = subprocess.run([sys.executable, "-m", "ipens_plugin.evaluation.evaluate", str(export), str(tmp_path / "nope"),
                               "--output", str(tmp_path / "e2")], capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "does not exist" in missing.stderr

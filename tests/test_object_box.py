@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from ipens_plugin.object_box import common_view_box
+from ipens_plugin.geometry.boxes import common_view_box
 from ipens_plugin.synth.scene import Camera, look_at, project
 
 SEARCH = torch.tensor([[-10.0, -10.0, -10.0], [10.0, 10.0, 10.0]])

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ipens_plugin.plyio import (
+from ipens_plugin.formats.instances import (
     PlyError,
     instance_color,
     read_labelled_cloud,

@@ -13,19 +13,12 @@ import pytest
 import torch
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
-from ipens_plugin.coordinates import dataset_to_training_points, training_to_dataset_points
-from ipens_plugin.field_views import FieldViews
-from ipens_plugin.prompt_editor import PromptEditor
-from ipens_plugin.prompt_geometry import (
-    c2w_from_viser_pose,
-    nearest_camera,
-    pixel_in_image,
-    point_on_ray,
-    project_points,
-    vertical_fov,
-    viser_pose_from_c2w,
-)
-from ipens_plugin.prompts import PromptError, load_prompts, save_prompts
+from ipens_plugin.geometry.frames import dataset_to_training_points, training_to_dataset_points
+from ipens_plugin.surface.views import FieldViews
+from ipens_plugin.prompting.editor import PromptEditor
+from ipens_plugin.geometry.cameras import nearest_camera, pixel_in_image, point_on_ray, project_points, vertical_fov
+from ipens_plugin.viewer.viser_poses import c2w_from_viser_pose, viser_pose_from_c2w
+from ipens_plugin.formats.prompts import PromptError, load_prompts, save_prompts
 from ipens_plugin.synth import generate_scene
 
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from ipens_plugin.prompts import PromptError, load_prompts, parse_prompts, save_prompts
+from ipens_plugin.formats.prompts import PromptError, load_prompts, parse_prompts, save_prompts
 
 FRAMES = ["images/frame_00000.png", "images/frame_00001.png", "images/frame_00002.png"]
 SIZES = [(320, 240)] * 3

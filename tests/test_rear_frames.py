@@ -19,8 +19,8 @@ from skimage.metrics import structural_similarity
 sys.path.insert(0, str(Path(__file__).parent))
 from orbit_render import circular_centre_deg, render_orbit  # noqa: E402
 
-from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts  # noqa: E402
-from ipens_plugin.rear_frames import (  # noqa: E402
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts  # noqa: E402
+from ipens_plugin.prompting.rear_frames import (  # noqa: E402
     RearFrames,
     batch_ssim,
     excess_green,
@@ -30,7 +30,7 @@ from ipens_plugin.rear_frames import (  # noqa: E402
     select_rear_frames,
     ssim,
 )
-from ipens_plugin.rear_frames_cli import main as rear_main  # noqa: E402
+from ipens_plugin.prompting.rear_frames_cli import main as rear_main  # noqa: E402
 
 
 def run_centre_deg(rear: RearFrames, n_frames: int) -> float:
@@ -122,7 +122,7 @@ def generated(tmp_path_factory):
 
 @pytest.mark.parametrize("species", ["rice", "wheat"])
 def test_textured_walls_of_the_generator(generated, species):
-    from ipens_plugin.dataset import load_dataset_frames
+    from ipens_plugin.formats.dataset import load_dataset_frames
 
     data = load_dataset_frames(generated[species])
     n = len(data)

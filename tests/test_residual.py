@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ipens_plugin.residual import ResidualConfig, residual_binary, residual_labels
+from ipens_plugin.segmenters.residual import ResidualConfig, residual_binary, residual_labels
 
 
 def _square_with_hole_and_speck() -> np.ndarray:
@@ -105,7 +105,7 @@ def test_config_switch_and_key():
 
 
 def test_kernel_scales_with_image_height_and_keeps_thin_organs():
-    from ipens_plugin.residual import kernel_for_height
+    from ipens_plugin.segmenters.residual import kernel_for_height
 
     assert kernel_for_height(720) == 5
     assert kernel_for_height(1080) == 7

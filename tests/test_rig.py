@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from ipens_plugin.dataset import load_dataset_frames
+from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
 from ipens_plugin.rig.cli import main
 from ipens_plugin.rig.errors import RigError

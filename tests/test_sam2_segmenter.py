@@ -11,7 +11,7 @@ pytest.importorskip("sam2")
 
 from sam2.utils.misc import _load_img_as_tensor
 
-from ipens_plugin.prompts import parse_prompts
+from ipens_plugin.formats.prompts import parse_prompts
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.segmenters.sam2 import (
     DEFAULT_CONFIG,

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ipens_plugin.dataset import load_dataset_frames
-from ipens_plugin.prompts import load_prompts
+from ipens_plugin.formats.dataset import load_dataset_frames
+from ipens_plugin.formats.prompts import load_prompts
 from ipens_plugin.synth import generate_scene, organs
 from ipens_plugin.synth.cli import SynthArgs, main
 from ipens_plugin.synth.generate import SynthError, build_scene, read_surface_ply

@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
-from ipens_plugin.plyio import read_labelled_cloud
+from ipens_plugin.formats.instances import read_labelled_cloud
 from ipens_plugin.synth import generate_scene
 
 BIN = Path(sys.executable).parent
@@ -149,9 +149,9 @@ import numpy as np
 from nerfstudio.utils.eval_utils import eval_setup
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
-from ipens_plugin.prompts import load_prompts
+from ipens_plugin.formats.prompts import load_prompts
 from ipens_plugin.segmenters.frames import DatasetFrameSource
-from ipens_plugin.segmenters.weightfree import WeightFreeSegmenter
+from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
 
 allow_nerfstudio_checkpoints()
 _, pipeline, _, _ = eval_setup(__import__("pathlib").Path(sys.argv[1]), test_mode="inference")

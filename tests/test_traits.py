@@ -10,14 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ipens_plugin.plyio import write_instances
+from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.traits.leaf import arap_flatten, leaf_width, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
                                             project_to_local_quadrics, voxel_downsample)
 from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
-from ipens_plugin.traits.table import COLUMNS, REQUIRED_COLUMNS, compute_traits
+from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
+from ipens_plugin.traits.table import compute_traits
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
 
 

@@ -122,8 +122,8 @@ def trained(tmp_path_factory: pytest.TempPathFactory):
 
 
 def test_click_segment_and_see_instances(trained, tmp_path: Path) -> None:
-    from ipens_plugin.palette import instance_color
-    from ipens_plugin.prompts import load_prompts
+    from ipens_plugin.formats.palette import instance_color
+    from ipens_plugin.formats.prompts import load_prompts
 
     trainer, scene = trained
     pipeline = trainer.pipeline

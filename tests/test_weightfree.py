@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from ipens_plugin.field_views import FrameSurface
-from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts
-from ipens_plugin.segmenters.weightfree import (
+from ipens_plugin.surface.frame_surface import FrameSurface
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts
+from ipens_plugin.segmenters.weightfree.growth import (
     BACKGROUND,
     SurfaceCloud,
     WeightFreeConfig,

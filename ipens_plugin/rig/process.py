@@ -24,15 +24,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ipens_plugin.atomic import replace_directory
-from ipens_plugin.dataset import DEFAULT_UNITS
+from ipens_plugin.formats.atomic import replace_directory
+from ipens_plugin.geometry.units import DEFAULT_UNITS, units_per_metre
 from ipens_plugin.rig.errors import RigError
 from ipens_plugin.rig.frames import FrameSource, open_source, select_keyframes
 from ipens_plugin.rig.geometry import Similarity, depth_scale_ratio, orbit_frame, sample_depth, w2c_cv_to_c2w_gl
 from ipens_plugin.rig.sfm import CameraGuess, SfmResult, nerfstudio_intrinsics, run_sfm
 
 Units = Literal["mm", "cm", "m"]
-UNITS_PER_METRE: Dict[str, float] = {"mm": 1000.0, "cm": 100.0, "m": 1.0}
 CameraModel = Literal["SIMPLE_RADIAL", "RADIAL", "OPENCV", "PINHOLE", "SIMPLE_PINHOLE"]
 
 
@@ -254,7 +253,7 @@ def _process_into(input_path: Path, tmp: Path, out: Path, opts: ProcessOptions) 
         scale, scale_source = found.scale, f"marker ({found.n_markers} markers in {found.n_views} views)"
     elif source.has_depth and opts.depth:
         ratio, n_used = _depth_scale(sfm, depth_files)
-        scale, scale_source = ratio * UNITS_PER_METRE[opts.units], f"depth ({n_used} keypoints)"
+        scale, scale_source = ratio * units_per_metre(opts.units), f"depth ({n_used} keypoints)"
     else:
         units = DEFAULT_UNITS
         notes.append('no scale source (depth, --orbit-radius or --marker-size): units are arbitrary, "units": "unit"')

@@ -13,7 +13,7 @@ from typing import Dict, Protocol
 
 import numpy as np
 
-from ipens_plugin.prompts import PromptSet
+from ipens_plugin.formats.prompts import PromptSet
 
 FrameLabels = Dict[int, np.ndarray]
 """frame index (into transforms.json frames) -> [H, W] uint16 label image."""

@@ -9,7 +9,7 @@ from typing import Dict, List, Sequence, Tuple, Union
 import cv2
 import numpy as np
 
-from ipens_plugin.dataset import DatasetError, DatasetFrames, load_dataset_frames
+from ipens_plugin.formats.dataset import DatasetError, DatasetFrames, load_dataset_frames
 from ipens_plugin.segmenters.base import FrameSource
 
 

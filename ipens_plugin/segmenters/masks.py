@@ -17,31 +17,12 @@ import warnings
 from pathlib import Path
 from typing import Dict, List, Literal, Union
 
-import cv2
 import numpy as np
 
-from ipens_plugin.prompts import PromptSet
+from ipens_plugin.formats.label_images import MasksError, read_label_png
+from ipens_plugin.formats.prompts import PromptSet
 from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
 from ipens_plugin.segmenters.frames import frame_size_wh, frame_stems
-
-
-class MasksError(ValueError):
-    """A masks folder that does not follow CONTRACTS §3; the message names the file."""
-
-
-def read_label_png(path: Path) -> np.ndarray:
-    """One CONTRACTS §3 label image as [H, W] uint16 (checks channels and dtype, not size)."""
-    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if data is None:
-        raise MasksError(f"masks: cannot read {path} as an image")
-    if data.ndim != 2:
-        raise MasksError(
-            f"masks: {path} has {data.shape[2]} channels; expected a single-channel (grayscale) "
-            "uint8 or uint16 PNG whose pixel value is the target id"
-        )
-    if data.dtype not in (np.uint8, np.uint16):
-        raise MasksError(f"masks: {path} has dtype {data.dtype}; expected uint8 or uint16")
-    return data.astype(np.uint16, copy=False)
 
 
 class PrecomputedMasksSegmenter(Segmenter):

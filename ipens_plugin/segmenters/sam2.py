@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ipens_plugin.prompts import PromptSet
+from ipens_plugin.formats.prompts import PromptSet
 from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
 from ipens_plugin.segmenters.frames import frame_size_wh
 

@@ -29,8 +29,8 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
-from ipens_plugin.atomic import atomic_directory
-from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts, save_prompts
+from ipens_plugin.formats.atomic import atomic_directory
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, save_prompts
 from ipens_plugin.synth import noise
 from ipens_plugin.synth import organs as og
 from ipens_plugin.synth.plant import Plant, build_plant

@@ -16,8 +16,9 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from ipens_plugin.plyio import PlyError, read_labelled_cloud
-from ipens_plugin.traits.table import compute_traits, traits_csv_text, write_traits_csv
+from ipens_plugin.formats.instances import PlyError, read_labelled_cloud
+from ipens_plugin.formats.traits_csv import traits_csv_text, write_traits_csv
+from ipens_plugin.traits.table import compute_traits
 
 
 @dataclass

@@ -25,23 +25,10 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-UNITS_PER_CM: Dict[str, float] = {
-    "cm": 1.0, "centimeter": 1.0, "centimetre": 1.0, "centimeters": 1.0, "centimetres": 1.0,
-    "mm": 10.0, "millimeter": 10.0, "millimetre": 10.0, "millimeters": 10.0, "millimetres": 10.0,
-    "m": 0.01, "meter": 0.01, "metre": 0.01, "meters": 0.01, "metres": 0.01,
-    "in": 1.0 / 2.54, "inch": 1.0 / 2.54, "inches": 1.0 / 2.54,
-}
+from ipens_plugin.geometry.units import units_per_cm
 
 VOXEL_CM: Dict[str, float] = {"grain": 0.03, "panicle": 0.05, "leaf": 0.08, "stem": 0.10, "other": 0.05}
 """Default voxel edge per organ rule, in centimetres (see the module docstring)."""
-
-
-def units_per_cm(units: str) -> Tuple[float, Optional[str]]:
-    """How many dataset units make a centimetre, and a note when the unit is unknown (then taken as cm)."""
-    factor = UNITS_PER_CM.get(str(units).strip().lower())
-    if factor is None:
-        return 1.0, f"units {units!r} unknown; default sizes assume cm"
-    return factor, None
 
 
 @dataclass(frozen=True)

@@ -24,17 +24,13 @@ Every figure that cannot be computed is left empty and the `note` column says wh
 
 from __future__ import annotations
 
-import csv
-import io
-import math
 from dataclasses import dataclass
-from typing import Callable, Dict, Iterable, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.spatial import cKDTree
 
-from ipens_plugin.atomic import atomic_write_text
 from ipens_plugin.traits.leaf import arap_flatten, dense_chart, leaf_width, midrib_chart, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import boundary_length, loop_subdivide, mesh_area, sheet_alpha_mesh
@@ -43,11 +39,6 @@ from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spac
 from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
 from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
 
-REQUIRED_COLUMNS = ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
-EXTRA_COLUMNS = ["area_hull", "area_repaired", "area_subdivided", "area_mesh", "width_mesh", "volume_alpha",
-                 "volume_ellipsoid", "noise_sigma", "volume_voxels", "volume_hull", "length_walk", "width_max_raw",
-                 "arap_energy", "alpha", "voxel_size", "n_points_used", "note"]
-COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS
 
 _RULES = {"grain": "grain", "grains": "grain", "seed": "grain",
           "panicle": "panicle", "panicles": "panicle", "spike": "panicle", "ear": "panicle",
@@ -217,50 +208,3 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     if row.notes:
         row.values["note"] = "; ".join(row.notes)
     return row.values
-
-
-def _fmt(value: object) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, float):
-        return "" if not math.isfinite(value) else f"{value:.6g}"
-    return str(value)
-
-
-def traits_csv_text(rows: Iterable[Dict[str, object]]) -> str:
-    """CSV text with the CONTRACTS §5 columns first, then the extras."""
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(COLUMNS)
-    for row in rows:
-        writer.writerow([_fmt(row.get(c)) for c in COLUMNS])
-    return buf.getvalue()
-
-
-def write_traits_csv(path, rows: Iterable[Dict[str, object]]) -> None:
-    """Write the trait table atomically."""
-    atomic_write_text(path, traits_csv_text(rows))
-
-
-def read_traits_csv(path) -> List[Dict[str, object]]:
-    """Rows of a traits.csv, numbers as floats (None where empty), id as int."""
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"{path}: missing columns {missing}")
-        rows = []
-        for r in reader:
-            out: Dict[str, object] = {}
-            for k, v in r.items():
-                if k in ("label", "units", "note"):
-                    out[k] = v
-                elif k == "id":
-                    out[k] = int(v)
-                else:
-                    try:
-                        out[k] = float(v) if v != "" else None
-                    except ValueError:
-                        out[k] = v
-            rows.append(out)
-    return rows

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Callable, Iterable, List, Optional, Sequence, Tuple
 
-from ipens_plugin.autoprompt.pnp_points import GridMode, pnp_points
-from ipens_plugin.autoprompt.yolo_onnx import Detection
-from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts
+from ipens_plugin.prompting.autoprompt.pnp_points import GridMode, pnp_points
+from ipens_plugin.prompting.autoprompt.yolo_onnx import Detection
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts
 
 
 def frame_prompt(frame_index: int, det: Detection, grid_size: int, radius: int, grid_mode: GridMode) -> Optional[FramePrompt]:

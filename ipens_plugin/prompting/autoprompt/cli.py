@@ -15,10 +15,10 @@ import cv2
 import tyro
 from tqdm import tqdm
 
-from ipens_plugin.autoprompt.generate import prompts_from_detections
-from ipens_plugin.autoprompt.yolo_onnx import Detection, ModelError, YoloSegModel
-from ipens_plugin.dataset import DatasetError, load_dataset_frames
-from ipens_plugin.prompts import PromptError, parse_prompts, prompts_to_dict, save_prompts
+from ipens_plugin.prompting.autoprompt.generate import prompts_from_detections
+from ipens_plugin.prompting.autoprompt.yolo_onnx import Detection, ModelError, YoloSegModel
+from ipens_plugin.formats.dataset import DatasetError, load_dataset_frames
+from ipens_plugin.formats.prompts import PromptError, parse_prompts, prompts_to_dict, save_prompts
 
 
 class AutopromptError(ValueError):

@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ipens_plugin.prompts import FramePrompt, PromptSet, TargetPrompts, parse_prompts, prompts_to_dict
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, parse_prompts, prompts_to_dict
 
 
 @dataclass

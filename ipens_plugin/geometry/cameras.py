@@ -1,11 +1,10 @@
-"""The geometry of clicking in the 3D viewer: a click ray -> a surface point -> a key-frame pixel.
+"""Pinhole cameras: project points to pixels, points along rays, the nearest camera to a pose.
 
-A click in the viser viewer arrives as a ray in nerfstudio's training frame. The model
-renders that ray's depth, which gives the surface point under the click; the point goes
-to the dataset frame (`ipens_plugin.coordinates`) and is projected into the key frame's
-pinhole camera, so the prompt is stored as that frame's pixel (x right, y down, original
-resolution), as CONTRACTS §2 wants. Snapping the view to a camera needs the inverse
-direction: a training-frame camera pose as a viser camera (position, orientation, fov).
+A click in the viewer arrives as a ray; the surface point under it is projected into the
+key frame's camera, so the prompt is stored as that frame's pixel (x right, y down,
+original resolution), as docs/formats.md §2 wants. The export, the plant box and depth
+refinement project with the same function. The viser side (viewer poses) is in
+`ipens_plugin.viewer.viser_poses`.
 
 Pixel convention: pixel (i, j) covers [i, i+1) x [j, j+1); its centre is (i + 0.5, j + 0.5),
 which is where nerfstudio casts the ray of that pixel. Cameras are OpenGL (x right, y up,
@@ -17,11 +16,6 @@ from __future__ import annotations
 from typing import Tuple
 
 import numpy as np
-import viser.transforms as vtf
-
-VISER_SCALE = 10.0
-"""nerfstudio's viewer draws the training frame scaled by this (VISER_NERFSTUDIO_SCALE_RATIO)."""
-
 
 def point_on_ray(origin: np.ndarray, direction: np.ndarray, depth: float) -> np.ndarray:
     """[3] point at `depth` along the ray; `direction` is normalised first (rendered depth is metric along it)."""
@@ -77,23 +71,6 @@ def nearest_camera(c2w: np.ndarray, cameras_c2w: np.ndarray, angle_weight: float
     forward = -cameras_c2w[:, :3, 2]
     cosine = forward @ (-c2w[:3, 2])
     return int(np.argmin(distance + angle_weight * (1.0 - cosine)))
-
-
-def viser_pose_from_c2w(c2w_training: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """(wxyz, position) of the viser camera that looks like the OpenGL training-frame pose `c2w_training`.
-
-    viser cameras are OpenCV (looking down +z, y down): the OpenGL rotation is turned half a
-    turn about its x axis, and positions are scaled by `VISER_SCALE`, as the viewer does.
-    """
-    c2w = np.asarray(c2w_training, dtype=np.float64)
-    rotation = vtf.SO3.from_matrix(c2w[:3, :3]) @ vtf.SO3.from_x_radians(np.pi)
-    return rotation.wxyz, c2w[:3, 3] * VISER_SCALE
-
-
-def c2w_from_viser_pose(wxyz: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """[3, 4] OpenGL training-frame camera-to-world of a viser camera (inverse of `viser_pose_from_c2w`)."""
-    rotation = (vtf.SO3(np.asarray(wxyz, dtype=np.float64)) @ vtf.SO3.from_x_radians(np.pi)).as_matrix()
-    return np.concatenate([rotation, np.asarray(position, dtype=np.float64)[:, None] / VISER_SCALE], axis=1)
 
 
 def vertical_fov(fy: float, height_px: int) -> float:

@@ -21,11 +21,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ipens_plugin.coordinates import dataset_to_training_points
-from ipens_plugin.depth_refinement import DepthRefinement
-from ipens_plugin.field_views import FieldViews
-from ipens_plugin.lifting import assign_instances
-from ipens_plugin.mask_grid import MaskGrid
+from ipens_plugin.geometry.frames import dataset_to_training_points
+from ipens_plugin.surface.refine import DepthRefinement
+from ipens_plugin.surface.views import FieldViews
+from ipens_plugin.lifting.lift import assign_instances
+from ipens_plugin.lifting.grid import MaskGrid
 
 @dataclass
 class SurfacePoints:

@@ -4,9 +4,9 @@ SAM2 carries masks through a video with a learned memory. Here the trained radia
 field plays that role: it knows the 3D surface behind every pixel of every frame.
 
 1. Surface: every frame is rendered once, counting only what the field puts inside the
-   plant's box (`box_depth.py`: a thin organ in front of the booth gets its own depth, not
+   plant's box (`surface/box_depth.py`: a thin organ in front of the booth gets its own depth, not
    the wall's); each pixel's median-depth point (dataset frame), slid along its ray to where
-   the photos agree (`depth_refinement.py`), joins a surface cloud, voxel-averaged, with the
+   the photos agree (`surface/refine.py`), joins a surface cloud, voxel-averaged, with the
    photo's colour, when its in-box opacity reaches `min_cloud_opacity`.
 2. Seeds: each click of each target is lifted to the surface point under it.
 3. Growth: all targets grow at once over a k-nearest-neighbour graph of the surface by
@@ -27,8 +27,8 @@ field plays that role: it knows the 3D surface behind every pixel of every frame
    window whose per-frame colour model explains their photo colour clearly better, which
    puts boundaries on the image's own edges where depth and voxels are coarser than a pixel.
 
-Steps 1-6 are plain functions on arrays (tested in tests/test_weightfree.py); the class
-only renders the frames and calls them.
+Steps 1-6 are plain functions on arrays (tested in tests/test_weightfree.py);
+`segmenter.py` renders the frames and calls them.
 """
 
 from __future__ import annotations
@@ -42,13 +42,10 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
-from ipens_plugin.depth_refinement import DepthRefinement
-from ipens_plugin.field_views import FieldViews, FrameSurface
-from ipens_plugin.prompts import FramePrompt, PromptSet
-from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
-from ipens_plugin.traits.preprocess import units_per_cm
+from ipens_plugin.surface.frame_surface import FrameSurface
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet
+from ipens_plugin.segmenters.base import FrameLabels
 
 BACKGROUND = 0
 
@@ -91,7 +88,7 @@ class WeightFreeConfig:
     refine_iterations: int = 2
     """Rounds of refinement (a label moves at most `refine_radius_px` per round)."""
     refine_depth: bool = True
-    """Slide the field's surface points along their rays to where the photos agree (`depth_refinement.py`)
+    """Slide the field's surface points along their rays to where the photos agree (`surface/refine.py`)
     before building the surface cloud."""
     warn_photo_error: float = 12.0
     """Warn when the field's renders differ from the photos by more than this mean absolute error (RGB 0-255)."""
@@ -398,31 +395,3 @@ def segment_surfaces(
             label = label[: image.shape[0], : image.shape[1]]
         out[i] = refine_labels(label, image, cfg.refine_radius_px, cfg.refine_bins, cfg.refine_margin, cfg.refine_iterations)
     return out
-
-
-class WeightFreeSegmenter(Segmenter):
-    """Clicks grown over the radiance field's surface, carried to every frame through its depth."""
-
-    name = "weightfree"
-    depends_on_field = True
-
-    def __init__(self, views: FieldViews, config: WeightFreeConfig = WeightFreeConfig(), render_stride: int = 1) -> None:
-        self.views = views
-        self.config = config
-        self.render_stride = render_stride
-        """Render every `render_stride`-th pixel; labels are upsampled (nearest) and refined on the photo."""
-
-    def cache_key(self) -> str:
-        return f"weightfree({self.config}, render_stride={self.render_stride})"
-
-    def segment(self, frames: FrameSource, prompts: PromptSet) -> FrameLabels:
-        scale, _ = units_per_cm(self.views.frames.units)
-        box = self.views.model.object_aabb
-        surfaces = [
-            self.views.render(i, self.render_stride, box_training=box)
-            for i in tqdm(range(len(frames)), desc="weight-free: rendering frames")
-        ]
-        if self.config.refine_depth:
-            surfaces = self.views.refine_surfaces(surfaces, box, self.config.min_cloud_opacity, DepthRefinement.in_cm(scale))
-        images = [frames.image(i) for i in range(len(frames))]
-        return segment_surfaces(surfaces, images, prompts, self.config, scale)

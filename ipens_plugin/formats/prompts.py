@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ipens_plugin.atomic import atomic_write_text
+from ipens_plugin.formats.atomic import atomic_write_text
 
 PROMPTS_VERSION = 1
 KNOWN_LABELS = ("grain", "panicle", "leaf", "stem")

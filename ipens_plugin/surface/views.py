@@ -9,7 +9,7 @@ frame. Masks are not rendered here: the export reads the grid at each point.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
@@ -18,36 +18,12 @@ import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.cameras.rays import RayBundle
 
-from ipens_plugin.coordinates import dataset_to_training_points, dataset_to_training_poses, training_to_dataset_points
-from ipens_plugin.dataset import DatasetFrames, load_dataset_frames
-from ipens_plugin.depth_refinement import DepthRefinement, refine_frames
-from ipens_plugin.prompt_geometry import project_points
+from ipens_plugin.geometry.frames import dataset_to_training_points, dataset_to_training_poses, training_to_dataset_points
+from ipens_plugin.formats.dataset import DatasetFrames, load_dataset_frames
+from ipens_plugin.surface.refine import DepthRefinement, refine_frames
+from ipens_plugin.geometry.cameras import project_points
 from ipens_plugin.segmenters.frames import DatasetFrameSource
-
-
-OCCLUDER_OPACITY = 0.5
-"""A pixel at least this opaque hides what lies behind its rendered depth (for depth refinement)."""
-
-
-@dataclass
-class FrameSurface:
-    """What the field renders for one dataset frame, at `stride` (1 = original pixels); no masks."""
-
-    points_dataset: np.ndarray
-    """[H, W, 3] float32 median-depth surface point of each pixel, dataset frame and units (of the
-    samples inside the box when rendered with one)."""
-    z_depth: np.ndarray
-    """[H, W] float32 depth of that point along the camera's viewing axis, dataset units."""
-    rgb: np.ndarray
-    """[H, W, 3] uint8 rendered colour."""
-    accumulation: np.ndarray
-    """[H, W] float32 opacity along the ray (inside the box when rendered with one)."""
-    stride: int
-
-    def occluder_z_depth(self) -> np.ndarray:
-        """[H, W] z-depth where the render is opaque enough to hide what lies behind it, inf elsewhere."""
-        solid = (self.accumulation >= OCCLUDER_OPACITY) & np.isfinite(self.z_depth)
-        return np.where(solid, self.z_depth, np.inf).astype(np.float32)
+from ipens_plugin.surface.frame_surface import FrameSurface
 
 
 class FieldViews:

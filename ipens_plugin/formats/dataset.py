@@ -13,7 +13,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-DEFAULT_UNITS = "unit"
+from ipens_plugin.geometry.units import DEFAULT_UNITS
 
 
 class DatasetError(ValueError):

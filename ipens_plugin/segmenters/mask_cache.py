@@ -21,15 +21,14 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
-import cv2
 import numpy as np
 
-from ipens_plugin.dataset import DatasetFrames
-from ipens_plugin.prompts import PromptSet, prompts_to_dict
-from ipens_plugin.residual import ResidualConfig
+from ipens_plugin.formats.dataset import DatasetFrames
+from ipens_plugin.formats.prompts import PromptSet, prompts_to_dict
+from ipens_plugin.segmenters.residual import ResidualConfig
 from ipens_plugin.segmenters.base import FrameLabels, Segmenter
 from ipens_plugin.segmenters.frames import frame_stems
-from ipens_plugin.segmenters.masks import read_label_png
+from ipens_plugin.formats.label_images import read_label_png, write_label_png
 
 CACHE_VERSION = 1
 META_NAME = "meta.json"
@@ -130,8 +129,10 @@ class MaskCache:
                     )
                 if image.size and (image.min() < 0 or image.max() > np.iinfo(np.uint16).max):
                     raise MaskCacheError(f"mask cache: frame {index}: ids must fit in uint16")
-                if not cv2.imwrite(str(tmp / f"{stems[index]}.png"), image.astype(np.uint16)):
-                    raise MaskCacheError(f"mask cache: could not write {tmp / stems[index]}.png")
+                try:
+                    write_label_png(tmp / f"{stems[index]}.png", image)
+                except OSError as err:
+                    raise MaskCacheError(f"mask cache: {err}") from err
                 frames.append([int(index), stems[index]])
             meta = {"cache_version": CACHE_VERSION, "key": key, "frames": frames, "key_parts": key_parts}
             (tmp / META_NAME).write_text(json.dumps(meta, indent=1) + "\n")

@@ -28,20 +28,12 @@ from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.utils.rich_utils import CONSOLE
 from nerfstudio.viewer.viewer_elements import ViewerClick, ViewerControl, ViewerElement
 
-from ipens_plugin.coordinates import training_to_dataset_points
-from ipens_plugin.palette import instance_color
-from ipens_plugin.prompt_editor import PromptEditor
-from ipens_plugin.prompt_geometry import (
-    VISER_SCALE,
-    c2w_from_viser_pose,
-    nearest_camera,
-    pixel_in_image,
-    point_on_ray,
-    project_points,
-    vertical_fov,
-    viser_pose_from_c2w,
-)
-from ipens_plugin.prompts import KNOWN_LABELS, save_prompts
+from ipens_plugin.geometry.frames import training_to_dataset_points
+from ipens_plugin.formats.palette import instance_color
+from ipens_plugin.prompting.editor import PromptEditor
+from ipens_plugin.geometry.cameras import nearest_camera, pixel_in_image, point_on_ray, project_points, vertical_fov
+from ipens_plugin.viewer.viser_poses import VISER_SCALE, c2w_from_viser_pose, viser_pose_from_c2w
+from ipens_plugin.formats.prompts import KNOWN_LABELS, save_prompts
 
 if TYPE_CHECKING:
     from nerfstudio.viewer.viewer import Viewer
@@ -324,7 +316,7 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
         self._say(f"Key frame {index}: {self._pipeline.views.frames.file_paths[index]}")
 
     def _find_rear_frame(self) -> None:
-        from ipens_plugin.rear_frames import find_rear_frames
+        from ipens_plugin.prompting.rear_frames import find_rear_frames
 
         frames = self._pipeline.views.frames
         paths = [frames.image_path(i) for i in range(len(frames))]

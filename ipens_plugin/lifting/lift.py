@@ -30,7 +30,7 @@ import torch
 from nerfstudio.utils.math import intersect_aabb
 from torch import Tensor
 
-from ipens_plugin.mask_grid import query_grid, trilinear_corners
+from ipens_plugin.lifting.grid import query_grid, trilinear_corners
 
 
 @dataclass

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
-from ipens_plugin.prompt_geometry import project_points
+from ipens_plugin.geometry.cameras import project_points
 
 REFINE_SEARCH_CM = 3.0
 """Default half-width of the depth search: the field's depth of soil and pot is off by up to about 3 cm."""

@@ -29,7 +29,7 @@ from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ipens_plugin.prompts import PromptSet
+from ipens_plugin.formats.prompts import PromptSet
 
 Region = Literal["plant", "full"]
 

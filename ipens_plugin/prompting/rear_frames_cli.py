@@ -16,8 +16,8 @@ from typing import Annotated, Literal, Optional, Sequence
 import tyro
 from tqdm import tqdm
 
-from ipens_plugin.dataset import DatasetError, load_dataset_frames
-from ipens_plugin.rear_frames import DEFAULT_MAX_SIDE_PX, DEFAULT_RELATIVE, DEFAULT_THRESHOLD, find_rear_frames
+from ipens_plugin.formats.dataset import DatasetError, load_dataset_frames
+from ipens_plugin.prompting.rear_frames import DEFAULT_MAX_SIDE_PX, DEFAULT_RELATIVE, DEFAULT_THRESHOLD, find_rear_frames
 
 
 @dataclass

@@ -4,7 +4,7 @@
 plant as captured, with an `instance` and a `score` field per point); the
 per-target files `OUT/instances/<id>_<label>.ply` and the `color` entries of
 `OUT/instances.json` carry each target's own instance colour from
-`ipens_plugin.palette.instance_color` (the viewer's colours too), so that loading the folder in a viewer shows the organs apart.
+`ipens_plugin.formats.palette.instance_color` (the viewer's colours too), so that loading the folder in a viewer shows the organs apart.
 
 All coordinates are in the dataset frame and units. PLY I/O is plain numpy: a
 binary little-endian writer, and a reader for binary (either endianness) and
@@ -20,11 +20,10 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ipens_plugin.atomic import atomic_directory, atomic_write_bytes
-from ipens_plugin.palette import instance_color
+from ipens_plugin.formats.atomic import atomic_directory, atomic_write_bytes
+from ipens_plugin.formats.palette import instance_color
+from ipens_plugin.geometry.units import DEFAULT_UNITS
 
-DEFAULT_UNITS = "unit"
-"""Unit name when nothing says otherwise (CONTRACTS §1)."""
 UNKNOWN_LABEL = "unknown"
 """Label of an instance whose label no file names (e.g. a bare CloudCompare scalar field)."""
 
@@ -102,7 +101,7 @@ def write_ply_vertices(path: Path, fields: Sequence[Tuple[str, np.ndarray]]) -> 
     record = np.empty(n, dtype=dtype)
     for name, arr in fields:
         record[name] = arr
-    header = ["ply", "format binary_little_endian 1.0", "comment written by ipens_plugin.plyio",
+    header = ["ply", "format binary_little_endian 1.0", "comment written by ipens_plugin.formats.instances",
               f"element vertex {n}"]
     header += [f"property {_NP_TO_PLY[np.dtype(t).str.lstrip('<>|=')]} {name}" for name, t in dtype]
     header.append("end_header")

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ipens_plugin.prompt_geometry import project_points
+from ipens_plugin.geometry.cameras import project_points
 
 
 def common_view_box(

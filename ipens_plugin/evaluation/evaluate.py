@@ -25,10 +25,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import tyro
 
-from ipens_plugin.atomic import atomic_path, atomic_write_text
-from ipens_plugin.metrics import class_scores, instance_scores, point_set_scores, trait_errors
-from ipens_plugin.plyio import PlyError, read_labelled_cloud, read_ply_vertices
-from ipens_plugin.traits.table import organ_rule, read_traits_csv
+from ipens_plugin.formats.atomic import atomic_path, atomic_write_text
+from ipens_plugin.evaluation.metrics import class_scores, instance_scores, point_set_scores, trait_errors
+from ipens_plugin.formats.instances import PlyError, read_labelled_cloud, read_ply_vertices
+from ipens_plugin.formats.traits_csv import read_traits_csv
+from ipens_plugin.traits.table import organ_rule
 
 TRAITS = ("length", "width", "area", "volume")
 OUTPUTS = ("segmentation.csv", "traits_eval.csv", "trait_pairs.csv", "traits_scatter.png")
