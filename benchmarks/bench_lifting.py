@@ -31,9 +31,8 @@ from trained_scene import trained_pipeline
 from ipens_plugin.surface.refine import DepthRefinement
 from ipens_plugin.evaluation.evaluate import load_truth
 from ipens_plugin.surface.export import collect_instance_points
-from ipens_plugin.lifting.lift import rays_through_box
 from ipens_plugin.evaluation.metrics import class_scores, instance_scores, transfer_labels
-from ipens_plugin.pipeline import IPENSPipeline
+from ipens_plugin.pipeline import IPENSPipeline, rays_through_box
 from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts
 from ipens_plugin.formats.label_images import read_label_png
 
@@ -89,7 +88,7 @@ def print_scores(title: str, per_class: Dict[str, Dict[str, float]], targets: Di
 def timed_lift(pipeline: IPENSPipeline, prompts: PromptSet, method: str) -> float:
     """Seconds of lifting alone; the masks (from the cache) are attached for exactly these targets first."""
     pipeline.datamanager.attach_masks(pipeline.segment(prompts), prompts.ids)
-    pipeline.config.lifting = method
+    pipeline.config.lifting.method = method
     start = time.perf_counter()
     pipeline.lift(prompts)
     return time.perf_counter() - start
@@ -98,7 +97,7 @@ def timed_lift(pipeline: IPENSPipeline, prompts: PromptSet, method: str) -> floa
 def render_pass_seconds(pipeline: IPENSPipeline) -> float:
     """One no-grad render pass (rgb, depth, ...) over exactly the rays lifting visits (those through the grid)."""
     cameras = pipeline.datamanager.train_dataset.cameras.to(pipeline.device)
-    chunk = pipeline.config.lifting_chunk_rays
+    chunk = pipeline.config.lifting.chunk_rays
     aabb = pipeline.grid_aabb().to(pipeline.device)
     pipeline.model.eval()
     start = time.perf_counter()
@@ -171,7 +170,7 @@ def run_weightfree(pipeline: IPENSPipeline, data: Path, species: str, size: Dict
     sizes = [(size["width"], size["height"])] * len(frames_meta)
     prompts = load_prompts(data / "prompts.json", [f["file_path"] for f in frames_meta], sizes)
     pipeline.config.segmenter = "weightfree"
-    pipeline.config.lifting = "linear"
+    pipeline.config.lifting.method = "linear"
     start = time.perf_counter()
     pipeline.segment_and_lift(prompts)
     per_class = scores_3d(pipeline, data)

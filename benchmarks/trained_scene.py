@@ -68,6 +68,6 @@ def trained_pipeline(species: str, steps: int = 3000, **scene_args) -> Tuple[IPE
         marker.write_text(str(config_path))
     _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
     preset = ipens_lite_trainer_config().pipeline
-    pipeline.config.lifting_lambda = preset.lifting_lambda
+    pipeline.config.lifting = preset.lifting
     pipeline.config.model.mask_grid_resolution = preset.model.mask_grid_resolution
     return pipeline, data

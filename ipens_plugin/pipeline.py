@@ -11,40 +11,35 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Literal, Optional, Tuple, Type
+from typing import Any, Callable, Dict, List, Literal, Optional, Type
 
 import torch
+import tyro
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils.math import intersect_aabb
 from nerfstudio.utils.rich_utils import CONSOLE
+from torch import Tensor
 from torch.cuda.amp.grad_scaler import GradScaler
 
-from ipens_plugin.geometry.frames import dataset_to_training_points
 from ipens_plugin.datamanager import IPENSDataManagerConfig
 from ipens_plugin.formats.dataset import load_dataset_frames
-from ipens_plugin.surface.views import FieldViews
-from ipens_plugin.lifting.lift import RayChunk, VoteAccumulator, lift_sgd, rays_through_box
-from ipens_plugin.segmenters.mask_cache import MaskCache, mask_cache_key_parts
-from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.formats.prompts import PromptSet, load_prompts
-from ipens_plugin.segmenters.residual import ResidualConfig, kernel_for_height
+from ipens_plugin.geometry.frames import dataset_to_training_points
+from ipens_plugin.legacy_config import upgrade_pipeline_state
+from ipens_plugin.lifting.lift import LiftingConfig, RayChunk, VoteAccumulator, lift_sgd
+from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.segmenters.base import FrameLabels, Segmenter
+from ipens_plugin.segmenters.choose import SegmenterName, check_segmenter_inputs, make_segmenter
 from ipens_plugin.segmenters.frames import DatasetFrameSource
+from ipens_plugin.segmenters.mask_cache import MaskCache, mask_cache_key_parts
+from ipens_plugin.segmenters.residual import ResidualConfig
+from ipens_plugin.segmenters.sam2 import SAM2Options
+from ipens_plugin.segmenters.weightfree.growth import WeightFreeConfig
+from ipens_plugin.surface.views import FieldViews
 
 ProgressFn = Callable[[str, float], None]
 """Called with a step name and a fraction in [0, 1] during long work (console, viewer panel)."""
-
-
-@dataclass
-class SAM2Options:
-    """SAM2 video predictor settings (see docs/segmenters.md for where the checkpoint goes)."""
-
-    config: str = "configs/sam2.1/sam2.1_hiera_l.yaml"
-    """Packaged SAM2 config; the paper used sam2.1_hiera_large."""
-    checkpoint: Optional[Path] = None
-    """Checkpoint file; None looks in $IPENS_SAM2_CHECKPOINT, then ~/.cache/ipens/sam2/."""
-    working_resolution: Optional[int] = None
-    """Square input size SAM2 runs at (its default is 1024); masks still come back in original pixels."""
 
 
 @dataclass
@@ -55,36 +50,35 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     datamanager: IPENSDataManagerConfig = field(default_factory=IPENSDataManagerConfig)
     model: IPENSModelConfig = field(default_factory=IPENSModelConfig)
     prompts: Optional[Path] = None
-    """Prompts file (CONTRACTS §2), read when training. Without it only the radiance field is trained."""
-    segmenter: Literal["weightfree", "sam2", "masks"] = "weightfree"
+    """Prompts file (docs/formats.md §2), read when training. Without it only the radiance field is trained."""
+    segmenter: SegmenterName = "weightfree"
     """2D segmenter: weight-free (no checkpoint needed), SAM2 (needs a checkpoint), or precomputed masks."""
     masks_dir: Optional[Path] = None
-    """Folder of label PNGs for `--pipeline.segmenter masks` (CONTRACTS §3)."""
+    """Folder of label PNGs for `--pipeline.segmenter masks` (docs/formats.md §3)."""
     sam2: SAM2Options = field(default_factory=SAM2Options)
-    residual: bool = True
-    """Residual handling (close then open) on every mask, as in the paper."""
-    residual_kernel: Optional[int] = None
-    """Side in pixels of residual handling's square kernel; default the paper's 5 px per 720 px of image height."""
-    lifting: Literal["linear", "sgd"] = "linear"
-    """linear: one pass of votes (fast, default); sgd: the paper's SGD on L_proj."""
-    lifting_lambda: float = 0.3
-    """lambda of L_proj: weight of the penalty for mask outside the 2D mask. A voxel joins target i when more
-    than lambda / (1 + lambda) of its weighted views say i: 0.3 (23 %) keeps thin organs that a
-    partly transparent field also shows in views of what lies behind them (docs/how-it-works.md)."""
-    lifting_class_lambda: Tuple[Tuple[str, float], ...] = (("grain", 0.05),)
-    """Per-class lambdas that replace `lifting_lambda` for targets of that label: a grain is 1-2 px in
-    most views, so few of the views through its voxels hit it."""
-    lifting_lr: float = 0.1
-    """SGD learning rate (only for `--pipeline.lifting sgd`)."""
-    lifting_chunk_rays: int = 1 << 14
-    """Rays rendered at once while lifting (the paper's 2^14)."""
-    grid_bounds: Optional[Tuple[float, float, float, float, float, float]] = None
-    """Crop of the mask grid: x0 y0 z0 x1 y1 z1 in the dataset frame and units; default the plant's box
-    (the volume nearly every camera sees, object_box.py)."""
+    weightfree: WeightFreeConfig = field(default_factory=WeightFreeConfig)
+    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    lifting: LiftingConfig = field(default_factory=LiftingConfig)
     mask_cache_dir: Optional[Path] = None
     """Where per-frame masks are cached; default DATA/.ipens_cache/masks."""
     rear_frame_check: bool = True
     """At the start of training, find the rear frames (SSIM, paper Algorithm 2) and say which lack prompts."""
+    viewer_panel: tyro.conf.Suppress[Optional[Callable[["IPENSPipeline"], Any]]] = None
+    """Builds the viewer's IPENS panel for this pipeline (set by the method presets; the pipeline never
+    imports the viewer). nerfstudio's viewer finds the panel as the pipeline's `viewer_panel` attribute."""
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        """Load a config.yml of an earlier release: its flat settings move into today's nested ones."""
+        self.__dict__.update(upgrade_pipeline_state(state, type(self)))
+
+
+def rays_through_box(origins: Tensor, directions: Tensor, aabb: Tensor) -> Tensor:
+    """[R] bool: whether each ray (origin [R, 3], direction [R, 3], t >= 0) passes through box `aabb` [2, 3].
+
+    A ray that misses the grid's box adds nothing to any voxel, so lifting skips its density pass.
+    """
+    t_min, _ = intersect_aabb(origins, directions, aabb.reshape(-1), invalid_value=float("inf"))
+    return torch.isfinite(t_min)
 
 
 class IPENSPipeline(VanillaPipeline):
@@ -109,20 +103,13 @@ class IPENSPipeline(VanillaPipeline):
             CONSOLE.print(
                 f"[bold]IPENS[/bold]: {len(self.prompts.targets)} targets prompted on frames {self.prompts.key_frames()}"
             )
-        if config.segmenter == "masks" and config.masks_dir is None:
-            raise ValueError("--pipeline.segmenter masks needs --pipeline.masks-dir DIR (CONTRACTS §3)")
-        if config.segmenter == "sam2" and self.prompts is not None:
-            from ipens_plugin.segmenters.sam2 import find_checkpoint
-
-            find_checkpoint(config.sam2.config, config.sam2.checkpoint)
-        if config.residual_kernel is not None:
-            ResidualConfig(enabled=config.residual, kernel_size=config.residual_kernel)
+        if self.prompts is not None or config.segmenter == "masks":
+            check_segmenter_inputs(config.segmenter, config.masks_dir, config.sam2)
         super().__init__(config, device, test_mode, world_size, local_rank, grad_scaler)
         self.data_dir = data_dir
         self._views: Optional[FieldViews] = None
-        from ipens_plugin.viewer.panel import IPENSViewerPanel
-
-        self.viewer_panel = IPENSViewerPanel(self)  # nerfstudio's viewer finds it here (viewer_panel.py)
+        self.viewer_panel = config.viewer_panel(self) if config.viewer_panel is not None else None
+        """nerfstudio's viewer installs this ViewerElement (and ViewerControl) it finds on the pipeline."""
 
     @property
     def views(self) -> FieldViews:
@@ -161,30 +148,14 @@ class IPENSPipeline(VanillaPipeline):
 
     def make_segmenter(self) -> Segmenter:
         """The segmenter chosen by `--pipeline.segmenter`."""
-        if self.config.segmenter == "masks":
-            from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
-
-            return PrecomputedMasksSegmenter(self.config.masks_dir, unknown_ids="drop")
-        if self.config.segmenter == "sam2":
-            from ipens_plugin.segmenters.sam2 import SAM2Segmenter
-
-            options = self.config.sam2
-            return SAM2Segmenter(
-                config=options.config,
-                checkpoint=options.checkpoint,
-                working_resolution=options.working_resolution,
-                device=str(self.device),
-            )
-        from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
-
-        return WeightFreeSegmenter(self.views)
+        cfg = self.config
+        return make_segmenter(cfg.segmenter, cfg.masks_dir, cfg.sam2, cfg.weightfree, lambda: self.views, str(self.device))
 
     def segment(self, prompts: PromptSet, progress: Optional[ProgressFn] = None) -> FrameLabels:
         """Per-frame label images of every target, from the mask cache when the inputs are unchanged."""
         frames = load_dataset_frames(self.data_dir)
         segmenter = self.make_segmenter()
-        kernel = self.config.residual_kernel or kernel_for_height(min(h for _, h in frames.sizes_wh))
-        residual = ResidualConfig(enabled=self.config.residual, kernel_size=kernel)
+        residual = self.config.residual.for_height(min(h for _, h in frames.sizes_wh))
         cache = MaskCache(self.config.mask_cache_dir or self.data_dir / ".ipens_cache" / "masks")
         key_parts = mask_cache_key_parts(frames, prompts, segmenter, residual)
         if segmenter.depends_on_field:
@@ -214,9 +185,9 @@ class IPENSPipeline(VanillaPipeline):
 
     def grid_aabb(self) -> torch.Tensor:
         """[2, 3] training-frame box of the mask grid: the object box, or `grid_bounds` moved there."""
-        if self.config.grid_bounds is None:
+        if self.config.lifting.grid_bounds is None:
             return self.model.object_aabb.detach().clone().float()
-        x0, y0, z0, x1, y1, z1 = self.config.grid_bounds
+        x0, y0, z0, x1, y1, z1 = self.config.lifting.grid_bounds
         corners = torch.tensor(
             [[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)], dtype=torch.float64
         )
@@ -230,7 +201,7 @@ class IPENSPipeline(VanillaPipeline):
         """RayChunks of every training image's rays through the grid's box `aabb`: the field's samples and
         weights with each ray's 2D label (rays that miss the box cannot vote)."""
         cameras = self.datamanager.train_dataset.cameras.to(self.device)
-        chunk = self.config.lifting_chunk_rays
+        chunk = self.config.lifting.chunk_rays
         n_images = len(cameras)
         self.model.eval()
         for image_index in range(n_images):
@@ -256,13 +227,11 @@ class IPENSPipeline(VanillaPipeline):
         aabb = self.grid_aabb().to(self.device)
         resolution = self.config.model.mask_grid_resolution
         n_targets = len(prompts.targets)
-        by_class = {label.lower(): value for label, value in self.config.lifting_class_lambda}
-        lam = torch.tensor(
-            [by_class.get(t.label.lower(), self.config.lifting_lambda) for t in prompts.targets], device=self.device
-        )
+        lifting = self.config.lifting
+        lam = lifting.lambdas([t.label for t in prompts.targets]).to(self.device)
         start = time.perf_counter()
-        if self.config.lifting == "sgd":
-            scores = lift_sgd(self.ray_chunks(aabb, progress), n_targets, resolution, aabb, lam, self.config.lifting_lr)
+        if lifting.method == "sgd":
+            scores = lift_sgd(self.ray_chunks(aabb, progress), n_targets, resolution, aabb, lam, lifting.sgd_lr)
         else:
             accumulator = VoteAccumulator(n_targets, resolution, aabb)
             for chunk in self.ray_chunks(aabb, progress):
@@ -271,7 +240,7 @@ class IPENSPipeline(VanillaPipeline):
         self.model.mask_grid.set_scores(scores, aabb, prompts.ids, [t.label for t in prompts.targets])
         CONSOLE.print(
             f"[bold]IPENS[/bold]: lifted {n_targets} targets into a {resolution}^3 grid "
-            f"({self.config.lifting}) in {time.perf_counter() - start:.1f} s"
+            f"({lifting.method}) in {time.perf_counter() - start:.1f} s"
         )
 
     def segment_and_lift(self, prompts: Optional[PromptSet] = None, progress: Optional[ProgressFn] = None) -> None:

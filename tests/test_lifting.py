@@ -9,10 +9,10 @@ from ipens_plugin.lifting.lift import (
     assign_instances,
     lift_sgd,
     projection_loss,
-    rays_through_box,
     render_masks,
 )
 from ipens_plugin.lifting.grid import MaskGrid, query_grid, trilinear_corners
+from ipens_plugin.pipeline import rays_through_box
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 

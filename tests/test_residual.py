@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ipens_plugin.segmenters.residual import ResidualConfig, residual_binary, residual_labels
+from ipens_plugin.segmenters.residual import ResidualConfig, kernel_for_height, residual_binary, residual_labels
 
 
 def _square_with_hole_and_speck() -> np.ndarray:
@@ -98,15 +98,24 @@ def test_config_switch_and_key():
     labels = np.zeros((20, 20), dtype=np.uint16)
     labels[3, 3] = 1
     assert ResidualConfig(enabled=False).apply(labels)[3, 3] == 1
-    assert ResidualConfig().apply(labels)[3, 3] == 0
-    assert ResidualConfig().cache_key() != ResidualConfig(kernel_size=3).cache_key()
+    assert ResidualConfig(kernel_size=5).apply(labels)[3, 3] == 0
+    assert ResidualConfig(kernel_size=5).cache_key() != ResidualConfig(kernel_size=3).cache_key()
+    assert ResidualConfig().cache_key() != ResidualConfig(kernel_size=5).cache_key()
     assert ResidualConfig(enabled=False).cache_key() != ResidualConfig().cache_key()
     assert set(ResidualConfig().apply_all({0: labels, 4: labels})) == {0, 4}
 
 
-def test_kernel_scales_with_image_height_and_keeps_thin_organs():
-    from ipens_plugin.segmenters.residual import kernel_for_height
+def test_default_kernel_follows_image_height():
+    assert ResidualConfig().for_height(720).kernel_size == 5
+    assert ResidualConfig().for_height(240).kernel_size == kernel_for_height(240) == 1
+    assert ResidualConfig(kernel_size=7).for_height(240).kernel_size == 7
+    speck = np.zeros((720, 40), dtype=np.uint16)
+    speck[100:103, 10:13] = 1
+    assert not ResidualConfig().apply(speck).any()
+    assert ResidualConfig().apply(speck[:240]).any()
 
+
+def test_kernel_scales_with_image_height_and_keeps_thin_organs():
     assert kernel_for_height(720) == 5
     assert kernel_for_height(1080) == 7
     assert kernel_for_height(240) == 1

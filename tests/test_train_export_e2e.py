@@ -83,7 +83,7 @@ def test_load_dir_only_lifts(trained):
     root, scene, common, _, config = trained
     again = _run(
         ["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "300",
-         "--load-dir", str(config.parent / "nerfstudio_models"), "--pipeline.lifting", "sgd", *common],
+         "--load-dir", str(config.parent / "nerfstudio_models"), "--pipeline.lifting.method", "sgd", *common],
         root,
     )
     assert "lifting only" in again.stdout and "(sgd)" in again.stdout

@@ -24,13 +24,39 @@ Label convention for rays: 1..N = channel (target) index, 0 = none of the target
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Tuple, Union
+from typing import Dict, Iterable, Literal, Optional, Sequence, Tuple, Union
 
 import torch
-from nerfstudio.utils.math import intersect_aabb
 from torch import Tensor
 
 from ipens_plugin.lifting.grid import query_grid, trilinear_corners
+
+
+@dataclass
+class LiftingConfig:
+    """How the 2D masks become the N-channel grid (`--pipeline.lifting.*`)."""
+
+    method: Literal["linear", "sgd"] = "linear"
+    """linear: one pass of votes (fast, default); sgd: the paper's SGD on L_proj."""
+    penalty_lambda: float = 0.3
+    """lambda of L_proj: weight of the penalty for mask outside the 2D mask. A voxel joins target i when more
+    than lambda / (1 + lambda) of its weighted views say i: 0.3 (23 %) keeps thin organs that a
+    partly transparent field also shows in views of what lies behind them (docs/how-it-works.md)."""
+    class_penalty_lambda: Tuple[Tuple[str, float], ...] = (("grain", 0.05),)
+    """Per-class lambdas that replace `penalty_lambda` for targets of that label: a grain is 1-2 px in
+    most views, so few of the views through its voxels hit it."""
+    sgd_lr: float = 0.1
+    """SGD learning rate (only for `--pipeline.lifting.method sgd`)."""
+    chunk_rays: int = 1 << 14
+    """Rays rendered at once while lifting (the paper's 2^14)."""
+    grid_bounds: Optional[Tuple[float, float, float, float, float, float]] = None
+    """Crop of the mask grid: x0 y0 z0 x1 y1 z1 in the dataset frame and units; default the plant's box
+    (the volume nearly every camera sees, geometry/boxes.py)."""
+
+    def lambdas(self, labels: Sequence[str]) -> Tensor:
+        """[N] lambda of each target, from its label (case-insensitive)."""
+        by_class: Dict[str, float] = {label.lower(): value for label, value in self.class_penalty_lambda}
+        return torch.tensor([by_class.get(label.lower(), self.penalty_lambda) for label in labels])
 
 
 @dataclass
@@ -43,15 +69,6 @@ class RayChunk:
     """[R, S] volume-rendering weights w_s."""
     labels: Tensor
     """[R] long: 1..N target channel, 0 none, -1 no information."""
-
-
-def rays_through_box(origins: Tensor, directions: Tensor, aabb: Tensor) -> Tensor:
-    """[R] bool: whether each ray (origin [R, 3], direction [R, 3], t >= 0) passes through box `aabb` [2, 3].
-
-    A ray that misses the grid's box adds nothing to any voxel, so lifting skips its density pass.
-    """
-    t_min, _ = intersect_aabb(origins, directions, aabb.reshape(-1), invalid_value=float("inf"))
-    return torch.isfinite(t_min)
 
 
 class VoteAccumulator:

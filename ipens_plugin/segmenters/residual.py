@@ -8,8 +8,8 @@ image they came from; nothing is resized here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Dict
+from dataclasses import dataclass, replace
+from typing import Dict, Optional
 
 import cv2
 import numpy as np
@@ -90,17 +90,26 @@ def residual_labels(labels: np.ndarray, kernel_size: int = DEFAULT_KERNEL_SIZE) 
 
 @dataclass(frozen=True)
 class ResidualConfig:
-    """Whether and how callers apply residual handling (on by default, as in the paper)."""
+    """Whether and how residual handling runs on every mask (`--pipeline.residual.*`; on, as in the paper)."""
 
     enabled: bool = True
-    kernel_size: int = DEFAULT_KERNEL_SIZE
+    """Close then open every mask (paper Algorithm 1)."""
+    kernel_size: Optional[int] = None
+    """Side in pixels of the square kernel; None: the paper's 5 px per 720 px of image height."""
 
     def __post_init__(self) -> None:
-        _kernel(self.kernel_size)
+        if self.kernel_size is not None:
+            _kernel(self.kernel_size)
+
+    def for_height(self, image_height_px: int) -> "ResidualConfig":
+        """This config with the kernel fixed for images `image_height_px` tall (an explicit kernel stays)."""
+        return self if self.kernel_size is not None else replace(self, kernel_size=kernel_for_height(image_height_px))
 
     def apply(self, labels: np.ndarray) -> np.ndarray:
         """The label image after residual handling (unchanged when disabled)."""
-        return residual_labels(labels, self.kernel_size) if self.enabled else labels
+        if not self.enabled:
+            return labels
+        return residual_labels(labels, self.for_height(labels.shape[0]).kernel_size)
 
     def apply_all(self, frame_labels: Dict[int, np.ndarray]) -> Dict[int, np.ndarray]:
         """`apply` on every frame of a FrameLabels dict."""
@@ -108,4 +117,6 @@ class ResidualConfig:
 
     def cache_key(self) -> str:
         """Settings that change the output, for the mask cache."""
-        return f"residual(k={self.kernel_size})" if self.enabled else "residual(off)"
+        if not self.enabled:
+            return "residual(off)"
+        return f"residual(k={self.kernel_size if self.kernel_size is not None else 'per height'})"

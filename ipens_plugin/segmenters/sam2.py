@@ -26,6 +26,7 @@ it); `~/.cache/ipens/sam2/<name>.pt`, where <name> follows the config (e.g.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Union
@@ -44,6 +45,18 @@ CHECKPOINT_DIR = Path("~/.cache/ipens/sam2")
 # SAM2's loader normalises with the ImageNet mean and std (sam2.utils.misc.load_video_frames).
 IMG_MEAN = (0.485, 0.456, 0.406)
 IMG_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class SAM2Options:
+    """SAM2 video predictor settings (`--pipeline.sam2.*`; docs/segmenters.md says where the checkpoint goes)."""
+
+    config: str = DEFAULT_CONFIG
+    """Packaged SAM2 config; the paper used sam2.1_hiera_large."""
+    checkpoint: Optional[Path] = None
+    """Checkpoint file; None looks in $IPENS_SAM2_CHECKPOINT, then ~/.cache/ipens/sam2/."""
+    working_resolution: Optional[int] = None
+    """Square input size SAM2 runs at (its default is 1024); masks still come back in original pixels."""
 
 
 class SAM2CheckpointError(FileNotFoundError):

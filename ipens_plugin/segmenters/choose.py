@@ -1,0 +1,49 @@
+"""The segmenter `--pipeline.segmenter` names, built from the pipeline's settings.
+
+Heavy backends are imported only when chosen: SAM2 pulls in its package, the weight-free
+segmenter needs the trained field (`views`, asked for only then).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Literal, Optional
+
+from ipens_plugin.segmenters.base import Segmenter
+from ipens_plugin.segmenters.sam2 import SAM2Options, SAM2Segmenter, find_checkpoint
+from ipens_plugin.segmenters.weightfree.growth import WeightFreeConfig
+from ipens_plugin.surface.views import FieldViews
+
+SegmenterName = Literal["weightfree", "sam2", "masks"]
+
+
+def check_segmenter_inputs(name: SegmenterName, masks_dir: Optional[Path], sam2: SAM2Options) -> None:
+    """Fail in a second, before any image is loaded, on a choice that cannot run (no masks folder, no checkpoint)."""
+    if name == "masks" and masks_dir is None:
+        raise ValueError("--pipeline.segmenter masks needs --pipeline.masks-dir DIR (docs/formats.md §3)")
+    if name == "sam2":
+        find_checkpoint(sam2.config, sam2.checkpoint)
+
+
+def make_segmenter(
+    name: SegmenterName,
+    masks_dir: Optional[Path],
+    sam2: SAM2Options,
+    weightfree: WeightFreeConfig,
+    views: Callable[[], FieldViews],
+    device: str,
+) -> Segmenter:
+    """The segmenter called `name`; `views` gives the field's renderer when the weight-free one needs it."""
+    check_segmenter_inputs(name, masks_dir, sam2)
+    if name == "masks":
+        from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
+
+        assert masks_dir is not None
+        return PrecomputedMasksSegmenter(masks_dir, unknown_ids="drop")
+    if name == "sam2":
+        return SAM2Segmenter(
+            config=sam2.config, checkpoint=sam2.checkpoint, working_resolution=sam2.working_resolution, device=device
+        )
+    from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
+
+    return WeightFreeSegmenter(views(), weightfree)
