@@ -3,9 +3,9 @@
 Masks arrive as label images keyed by dataset frame index (transforms.json order), with
 target ids as values. Here they become per-training-image channel maps at the training
 images' resolution (1..N = channel of a target, 0 = none, -1 = no information), served
-per ray in `batch["mask_labels"]` and per camera for lifting.
+per camera for lifting (`camera_labels`).
 
-It also finds the plant's box from the training cameras alone (`object_box.py`) and hands
+It also finds the plant's box from the training cameras alone (`geometry/boxes.py`) and hands
 it to the model in the train dataset's metadata, before the model is built.
 """
 
@@ -34,7 +34,7 @@ OBJECT_AABB_KEY = "ipens_object_aabb"
 
 @dataclass
 class IPENSDataManagerConfig(VanillaDataManagerConfig):
-    """A ray datamanager that also serves per-ray 2D mask labels."""
+    """A ray datamanager that also holds the training images' 2D mask labels."""
 
     _target: Type = field(default_factory=lambda: IPENSDataManager)
     dataparser: NerfstudioDataParserConfig = field(default_factory=NerfstudioDataParserConfig)
@@ -53,7 +53,7 @@ def channel_map(labels: np.ndarray, target_ids: Sequence[int], size_hw: Tuple[in
 
 
 class IPENSDataManager(VanillaDataManager):
-    """VanillaDataManager + `mask_labels` per ray once masks are attached."""
+    """VanillaDataManager + the attached masks as per-camera channel maps."""
 
     config: IPENSDataManagerConfig
 
@@ -106,9 +106,6 @@ class IPENSDataManager(VanillaDataManager):
 
     def next_train(self, step: int) -> Tuple[RayBundle, Dict]:
         ray_bundle, batch = super().next_train(step)
-        if self.train_masks is not None:
-            indices = batch["indices"].to(self.train_masks.device).long()
-            batch["mask_labels"] = self.train_masks[indices[:, 0], indices[:, 1], indices[:, 2]]
         self._last_train_batch = batch
         return ray_bundle, batch
 

@@ -1,34 +1,38 @@
 """IPENSModel: nerfacto's radiance field plus the N-channel mask grid.
 
-The radiance field is nerfstudio's nerfacto (the paper's choice); `ipens-lite` only
-configures it for a CPU. The model adds:
+The radiance field is nerfstudio's nerfacto (the paper's choice); `ipens-lite` configures
+it for a CPU, with plane fields built in place of nerfacto's hash-grid field and proposal
+networks (`field_backend="planes"`; no hash grid is built, so its settings are unused
+there). The model adds:
 - `object_aabb`, the plant's box in the training frame (from the datamanager, see
-  `object_box.py`): the mask grid's default region and the plane field's fine region;
-- `mask_grid`, saved in the checkpoint, filled by lifting (see `lifting.py`);
+  `geometry/boxes.py`): the mask grid's default region and the plane field's fine region;
+- `mask_grid`, saved in the checkpoint, filled by lifting (see `lifting/lift.py`);
 - `sample_weights`, the no-grad density pass lifting and export need (no colour MLP);
 - per-ray mask outputs `ipens_masks` [R, N] and `ipens_instances` (an RGB view of the
   instances in their colours) whenever the grid is filled and the model is not training;
 - `box_depth` and `box_accumulation` [R, 1], the median depth and opacity of the samples
-  inside `surface_box` (see `box_depth.py`), whenever that box is set and not training.
+  inside `surface_box` (see `surface/box_depth.py`), whenever that box is set and not training.
 """
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Optional, Tuple, Type
+from typing import Any, Dict, Iterator, Literal, Optional, Tuple, Type
 
+import nerfstudio.models.nerfacto as nerfacto_module
 import torch
 from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch import Tensor
 
-from ipens_plugin.surface.box_depth import in_box_median_depth
 from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
-from ipens_plugin.lifting.lift import assign_instances, render_masks
-from ipens_plugin.lifting.grid import MaskGrid
 from ipens_plugin.formats.palette import instance_colors
+from ipens_plugin.lifting.grid import MaskGrid
+from ipens_plugin.lifting.lift import assign_instances, render_masks
+from ipens_plugin.surface.box_depth import in_box_median_depth
 
 
 @dataclass
@@ -66,12 +70,11 @@ class IPENSModel(NerfactoModel):
     config: IPENSModelConfig
 
     def populate_modules(self) -> None:
-        with no_lpips_download():
-            super().populate_modules()
         object_aabb = self.kwargs["metadata"].get(OBJECT_AABB_KEY, self.scene_box.aabb)
         self.register_buffer("object_aabb", torch.as_tensor(object_aabb).detach().clone().float())
-        if self.config.field_backend == "planes":
-            self._use_plane_fields()
+        fields = self._plane_fields() if self.config.field_backend == "planes" else contextlib.nullcontext()
+        with no_lpips_download(), fields:
+            super().populate_modules()
         self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.object_aabb)
         self._captured: Optional[Tuple[Tensor, RaySamples]] = None
         self.mask_outputs = True
@@ -80,31 +83,44 @@ class IPENSModel(NerfactoModel):
         """[2, 3] training-frame box whose in-box depth and opacity eval renders add (None: not rendered)."""
         self.renderer_expected_depth.register_forward_hook(self._capture_final_samples, with_kwargs=True)
 
-    def _use_plane_fields(self) -> None:
-        """Swap nerfacto's hash-grid field and proposal networks for plane fields; the rest stays nerfacto."""
+    @contextlib.contextmanager
+    def _plane_fields(self) -> Iterator[None]:
+        """While nerfacto builds its modules, its field and proposal networks are plane fields.
+
+        nerfacto's `populate_modules` names `NerfactoField` and `HashMLPDensityField` from its
+        module; standing in for them there means no hash grid is built only to be thrown away,
+        and the rest (samplers, renderers, losses, `density_fns`) is nerfacto's own.
+        """
         cfg = self.config
-        self.field = PlaneField(
-            self.object_aabb,
-            resolutions=cfg.plane_resolutions,
-            object_resolutions=cfg.plane_object_resolutions,
-            density_grid_resolution=cfg.plane_density_grid_resolution,
-            direction_sh_levels=cfg.plane_direction_sh_levels,
-            channels=cfg.plane_channels,
-            hidden_dim=cfg.hidden_dim,
-            hidden_dim_color=cfg.hidden_dim_color,
-            average_init_density=cfg.average_init_density,
-        )
-        self.proposal_networks = torch.nn.ModuleList(
-            PlaneDensityField(
+
+        def plane_field(*_: Any, **__: Any) -> PlaneField:
+            return PlaneField(
+                self.object_aabb,
+                resolutions=cfg.plane_resolutions,
+                object_resolutions=cfg.plane_object_resolutions,
+                density_grid_resolution=cfg.plane_density_grid_resolution,
+                direction_sh_levels=cfg.plane_direction_sh_levels,
+                channels=cfg.plane_channels,
+                hidden_dim=cfg.hidden_dim,
+                hidden_dim_color=cfg.hidden_dim_color,
+                average_init_density=cfg.average_init_density,
+            )
+
+        def plane_proposal(*_: Any, **__: Any) -> PlaneDensityField:
+            return PlaneDensityField(
                 self.object_aabb,
                 resolutions=cfg.proposal_plane_resolutions,
                 object_resolutions=cfg.proposal_plane_object_resolutions,
                 density_grid_resolution=cfg.proposal_density_grid_resolution,
                 average_init_density=cfg.average_init_density,
             )
-            for _ in range(cfg.num_proposal_iterations)
-        )
-        self.density_fns = [network.density_fn for network in self.proposal_networks]
+
+        original = nerfacto_module.NerfactoField, nerfacto_module.HashMLPDensityField
+        nerfacto_module.NerfactoField, nerfacto_module.HashMLPDensityField = plane_field, plane_proposal
+        try:
+            yield
+        finally:
+            nerfacto_module.NerfactoField, nerfacto_module.HashMLPDensityField = original
 
     def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
         """Keep the weights nerfacto renders with, so masks and box depths reuse them instead of a second pass."""

@@ -2,9 +2,12 @@
 
 - `ipens`: the paper's settings — nerfacto radiance field, 30k steps, for a GPU.
 - `ipens-lite`: the same model and pipeline configured for 2 CPU cores: feature planes
-  with a fine log-density grid over the plant's box instead of hash grids, one proposal
-  network, fewer samples per ray, no per-step evaluation. See docs/cpu.md for the figures
-  behind each choice.
+  with a fine log-density grid over the plant's box instead of hash grids (so it sets no
+  hash-grid settings), one proposal network, fewer samples per ray, no per-step
+  evaluation. See docs/cpu.md for the figures behind each choice.
+
+Both compose the pipeline with the viewer's IPENS panel here: the pipeline itself never
+imports the viewer.
 
 Both pick the device automatically (an explicit `--machine.device-type` still wins) and
 bind the viewer to 127.0.0.1 (`--viewer.websocket-host 0.0.0.0` exposes it).
@@ -12,17 +15,18 @@ bind the viewer to 127.0.0.1 (`--viewer.websocket-host 0.0.0.0` exposes it).
 
 from __future__ import annotations
 
+from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
-from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 
 from ipens_plugin.compat import default_device_type
 from ipens_plugin.datamanager import IPENSDataManagerConfig
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.pipeline import IPENSPipelineConfig
 from ipens_plugin.trainer import IPENSTrainerConfig
+from ipens_plugin.viewer.panel import IPENSViewerPanel
 
 LOCAL_VIEWER_HOST = "127.0.0.1"
 
@@ -55,6 +59,7 @@ def ipens_trainer_config() -> IPENSTrainerConfig:
         machine=MachineConfig(device_type=default_device_type()),
         pipeline=IPENSPipelineConfig(
             datamanager=IPENSDataManagerConfig(train_num_rays_per_batch=4096, eval_num_rays_per_batch=4096),
+            viewer_panel=IPENSViewerPanel,
             model=IPENSModelConfig(
                 eval_num_rays_per_chunk=1 << 15,
                 average_init_density=0.01,
@@ -84,6 +89,7 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
         machine=MachineConfig(device_type=default_device_type()),
         pipeline=IPENSPipelineConfig(
             datamanager=IPENSDataManagerConfig(train_num_rays_per_batch=2048, eval_num_rays_per_batch=2048),
+            viewer_panel=IPENSViewerPanel,
             model=IPENSModelConfig(
                 field_backend="planes",
                 plane_resolutions=(64, 128, 256),
@@ -92,20 +98,11 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
                 plane_direction_sh_levels=2,
                 proposal_plane_resolutions=(32, 64),
                 proposal_density_grid_resolution=96,
-                implementation="torch",
-                num_levels=8,
-                base_res=16,
-                max_res=1024,
-                log2_hashmap_size=15,
                 hidden_dim=32,
                 hidden_dim_color=32,
-                appearance_embed_dim=8,
                 num_proposal_iterations=1,
                 num_proposal_samples_per_ray=(64,),
                 num_nerf_samples_per_ray=24,
-                proposal_net_args_list=[
-                    {"hidden_dim": 16, "log2_hashmap_size": 14, "num_levels": 5, "max_res": 128, "use_linear": False}
-                ],
                 proposal_warmup=1000,
                 proposal_weights_anneal_max_num_iters=500,
                 eval_num_rays_per_chunk=1 << 13,

@@ -1,6 +1,6 @@
 """`ipens-eval EXPORT SCENE --output OUT`: score an instance export against a generated scene's truth.
 
-EXPORT: a folder with instances.ply + instances.json (CONTRACTS §4) and, if present, traits.csv
+EXPORT: a folder with instances.ply + instances.json (docs/formats.md §4) and, if present, traits.csv
 (otherwise the traits are computed). SCENE: a folder from `ipens-synth` with gt/surface.ply
 (x y z, red green blue, instance) and gt/instances.json ({"units", "instances": [{"id", "class",
 "traits"}]}). Predicted ids are the prompts' target ids, which are the scene's instance ids; rows
@@ -25,6 +25,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import tyro
 
+from ipens_plugin.cli import run_command
 from ipens_plugin.formats.atomic import atomic_path, atomic_write_text
 from ipens_plugin.evaluation.metrics import class_scores, instance_scores, point_set_scores, trait_errors
 from ipens_plugin.formats.instances import PlyError, read_labelled_cloud, read_ply_vertices
@@ -142,7 +143,7 @@ def run(args: EvalArgs) -> int:
     if traits_csv.is_file():
         rows = read_traits_csv(traits_csv)
     else:
-        from ipens_plugin.traits.cli import traits_rows
+        from ipens_plugin.traits.table import traits_rows
 
         rows = traits_rows(pred.points, pred.instance, pred.labels_by_id, pred.units, progress=not args.quiet)
     predicted = {int(r["id"]): r for r in rows}
@@ -181,12 +182,8 @@ def run(args: EvalArgs) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = tyro.cli(EvalArgs, args=argv, description=__doc__)
-    try:
-        return run(args)
-    except (PlyError, FileExistsError, FileNotFoundError, ValueError) as err:
-        print(f"ipens-eval: error: {err}", file=sys.stderr)
-        return 2
+    errors = (PlyError, FileExistsError, FileNotFoundError, ValueError)
+    return run_command("ipens-eval", EvalArgs, run, errors, argv, __doc__)
 
 
 def entrypoint() -> None:

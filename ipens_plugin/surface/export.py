@@ -3,7 +3,7 @@
 Each frame is rendered; a pixel whose ray is opaque gives its median-depth surface point
 (dataset frame and units) and its rendered colour. Points outside the mask grid's box are
 left out (walls, floor). By default each point is then slid along its ray to where the
-photos of neighbouring frames agree best (`depth_refinement.py`): the field's depth of
+photos of neighbouring frames agree best (`surface/refine.py`): the field's depth of
 dark, weakly textured surfaces is centimetres off, the photos' is not. A point's instance
 is the target whose grid score at the point itself (trilinear) is highest and above the
 threshold; that score is exported with it. The score at the point, not the ray's
@@ -15,17 +15,53 @@ is kept per `dedupe_voxel` cell.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import List, Optional
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.geometry.frames import dataset_to_training_points
-from ipens_plugin.surface.refine import DepthRefinement
-from ipens_plugin.surface.views import FieldViews
-from ipens_plugin.lifting.lift import assign_instances
+from ipens_plugin.geometry.units import units_per_cm
 from ipens_plugin.lifting.grid import MaskGrid
+from ipens_plugin.lifting.lift import assign_instances
+from ipens_plugin.surface.refine import REFINE_SEARCH_CM, REFINE_STEP_CM, REFINE_VIEWS, DepthRefinement
+from ipens_plugin.surface.views import FieldViews
+
+DEDUPE_CM = 0.05
+"""One exported point per cell of this edge (cm): frames see the same surface many times."""
+
+
+@dataclass
+class ExportSettings:
+    """How densely the export samples the views and how it refines the points (`ns-export ipens-*` flags)."""
+
+    stride: int = 2
+    """Render every stride-th pixel of each frame (1 = every pixel)."""
+    min_opacity: float = 0.9
+    """Only pixels whose rendered opacity reaches this become points."""
+    score_threshold: float = 0.0
+    """A point belongs to the best-scoring target only if that score exceeds this."""
+    refine_depth: bool = True
+    """Slide each point along its ray to where the photos of neighbouring frames agree (docs/how-it-works.md)."""
+    refine_search_cm: float = REFINE_SEARCH_CM
+    """How far in front of and behind the rendered depth to search, in cm."""
+    refine_step_cm: float = REFINE_STEP_CM
+    """Spacing of the searched depths, in cm."""
+    refine_views: int = REFINE_VIEWS
+    """Neighbouring frames (within 60 degrees of viewing direction) each point is compared with."""
+    refine_min_gain: float = 0.0
+    """A point moves only where the photos agree at least this fraction better than at its rendered depth;
+    0.3 suits fields trained 10000 steps or more, whose organ depths are already right (docs/how-it-works.md)."""
+
+    def refinement(self, per_cm: float) -> Optional[DepthRefinement]:
+        """The depth refinement these settings ask for, in the units of a dataset with `per_cm` units per cm."""
+        if not self.refine_depth:
+            return None
+        return DepthRefinement.in_cm(per_cm, self.refine_search_cm, self.refine_step_cm, self.refine_views,
+                                     self.refine_min_gain)
 
 @dataclass
 class SurfacePoints:
@@ -114,3 +150,26 @@ def collect_instance_points(
         instance=target_ids[channel.numpy()][keep].astype(np.int32),
         score=best.numpy().astype(np.float32)[keep],
     )
+
+
+def export_instances(
+    views: FieldViews, grid: MaskGrid, settings: ExportSettings, out_dir: Path, overwrite: bool = False
+) -> InstancePoints:
+    """Collect the labelled points of a lifted model and write them as an instance export (docs/formats.md §4).
+
+    The one export path: `ns-export ipens-instances`, `ipens-traits` and the viewer's Export button call it.
+    """
+    per_cm, _ = units_per_cm(views.frames.units)
+    instances = collect_instance_points(
+        views,
+        grid,
+        stride=settings.stride,
+        min_opacity=settings.min_opacity,
+        score_threshold=settings.score_threshold,
+        dedupe_voxel=DEDUPE_CM * per_cm,
+        refinement=settings.refinement(per_cm),
+    )
+    targets = [{"id": i, "label": label} for i, label in zip(grid.target_ids, grid.labels)]
+    write_instances(out_dir, instances.points, instances.colours, instances.instance, instances.score, targets,
+                    views.frames.units, overwrite=overwrite)
+    return instances

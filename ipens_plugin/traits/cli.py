@@ -1,4 +1,4 @@
-"""`ipens-traits INSTANCES --output traits.csv`: the trait table (CONTRACTS §5) of a labelled cloud.
+"""`ipens-traits INSTANCES --output traits.csv`: the trait table (docs/formats.md §5) of a labelled cloud.
 
 INSTANCES is an instances.ply (labels and units from the instances.json beside it), an export
 folder, a folder of per-instance `<id>_<label>.ply` files, or a CloudCompare-style PLY whose
@@ -10,15 +10,14 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Optional, Sequence
 
-import numpy as np
 import tyro
-from tqdm import tqdm
 
-from ipens_plugin.formats.instances import PlyError, read_labelled_cloud
-from ipens_plugin.formats.traits_csv import traits_csv_text, write_traits_csv
-from ipens_plugin.traits.table import compute_traits
+from ipens_plugin.cli import run_command
+from ipens_plugin.formats.instances import PlyError
+from ipens_plugin.formats.traits_csv import traits_csv_text
+from ipens_plugin.traits.table import write_trait_table
 
 
 @dataclass
@@ -38,25 +37,8 @@ class TraitsArgs:
     """No progress bar and no table on stdout."""
 
 
-def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int, str], units: str,
-                voxel_cm: Optional[float] = None, progress: bool = True) -> List[Dict[str, object]]:
-    """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded)."""
-    ids = sorted(set(int(i) for i in labels_by_id) | set(int(i) for i in np.unique(instance) if i > 0))
-    rows = []
-    for tid in tqdm(ids, desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr):
-        rows.append(compute_traits(points[instance == tid], labels_by_id.get(tid, "unknown"), units, tid, voxel_cm))
-    return rows
-
-
 def run(args: TraitsArgs) -> int:
-    if args.output.exists() and not args.overwrite:
-        raise FileExistsError(f"{args.output} exists; pass --overwrite to replace it")
-    cloud = read_labelled_cloud(args.instances)
-    units = args.units or cloud.units
-    rows = traits_rows(cloud.points, cloud.instance, cloud.labels_by_id, units, args.voxel_cm, not args.quiet)
-    if not rows:
-        raise ValueError(f"{args.instances}: no instances (every point has instance 0)")
-    write_traits_csv(args.output, rows)
+    rows = write_trait_table(args.instances, args.output, args.units, args.voxel_cm, args.overwrite, not args.quiet)
     if not args.quiet:
         print(traits_csv_text(rows), end="")
         print(f"ipens-traits: wrote {len(rows)} rows to {args.output}", file=sys.stderr)
@@ -64,12 +46,8 @@ def run(args: TraitsArgs) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = tyro.cli(TraitsArgs, args=argv, description=__doc__)
-    try:
-        return run(args)
-    except (PlyError, FileExistsError, FileNotFoundError, ValueError) as err:
-        print(f"ipens-traits: error: {err}", file=sys.stderr)
-        return 2
+    errors = (PlyError, FileExistsError, FileNotFoundError, ValueError)
+    return run_command("ipens-traits", TraitsArgs, run, errors, argv, __doc__)
 
 
 def entrypoint() -> None:

@@ -1,4 +1,4 @@
-"""Trait rows per organ (rules from the label) and the trait table (CONTRACTS §5).
+"""Trait rows per organ (rules from the label) and the trait table (docs/formats.md §5).
 
 Rules (label, case-insensitive; a few synonyms accepted):
 - grain: `volume` = the noise-aware ellipsoid fit of all finite points (`volume_ellipsoid`,
@@ -24,13 +24,18 @@ Every figure that cannot be computed is left empty and the `note` column says wh
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
+from ipens_plugin.formats.instances import read_labelled_cloud
+from ipens_plugin.formats.traits_csv import write_traits_csv
 from ipens_plugin.traits.leaf import arap_flatten, dense_chart, leaf_width, midrib_chart, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import boundary_length, loop_subdivide, mesh_area, sheet_alpha_mesh
@@ -208,3 +213,31 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     if row.notes:
         row.values["note"] = "; ".join(row.notes)
     return row.values
+
+
+def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int, str], units: str,
+                voxel_cm: Optional[float] = None, progress: bool = True) -> List[Dict[str, object]]:
+    """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded)."""
+    ids = sorted(set(int(i) for i in labels_by_id) | set(int(i) for i in np.unique(instance) if i > 0))
+    rows = []
+    for tid in tqdm(ids, desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr):
+        rows.append(compute_traits(points[instance == tid], labels_by_id.get(tid, "unknown"), units, tid, voxel_cm))
+    return rows
+
+
+def write_trait_table(instances: Path, output: Path, units: Optional[str] = None, voxel_cm: Optional[float] = None,
+                      overwrite: bool = False, progress: bool = True) -> List[Dict[str, object]]:
+    """The trait table of a labelled cloud, written to `output` (docs/formats.md §5); returns its rows.
+
+    The one traits path: `ipens-traits`, `ns-export ipens-traits` and the viewer's Export button call it.
+    `units` overrides the cloud's; an existing `output` is refused unless `overwrite`.
+    """
+    if Path(output).exists() and not overwrite:
+        raise FileExistsError(f"{output} exists; pass --overwrite to replace it")
+    cloud = read_labelled_cloud(instances)
+    rows = traits_rows(cloud.points, cloud.instance, cloud.labels_by_id, units or cloud.units, voxel_cm, progress)
+    if not rows:
+        raise ValueError(f"{instances}: no instances (every point has instance 0)")
+    write_traits_csv(output, rows)
+    return rows
+

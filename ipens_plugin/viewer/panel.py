@@ -1,13 +1,16 @@
 """The IPENS panel of nerfstudio's viser viewer: click prompts on a key frame, segment, save, export.
 
-How it attaches: `IPENSPipeline` holds one `IPENSViewerPanel` as a public attribute. The
+How it attaches: the method presets set `--pipeline.viewer-panel` to this class, and
+`IPENSPipeline` holds one `IPENSViewerPanel` as its public `viewer_panel` attribute (the
+pipeline never imports the viewer; the panel sees it through `PanelHost`). The
 viewer scans the pipeline for `ViewerElement`s (installed under "Custom Elements" of the
 Control tab) and for `ViewerControl`s (handed the viewer itself); the panel is both, so it
 builds its GUI in `install` and gets the viewer, its viser server and the train lock in
 `_setup`. Without a viewer (ns-export, tests) the panel is an idle object.
 
 Every edit goes to a `PromptEditor`; the geometry (click ray -> surface point -> key-frame
-pixel, nearest camera, viser poses) is in `prompt_geometry`. Long steps (Segment, Export,
+pixel, nearest camera) is in `geometry/cameras.py`, viser poses in `viser_poses.py`. Long
+steps (Segment, Export,
 rear-frame search) run in a worker thread, holding the viewer's train lock while they use
 the model, and report progress and errors in the panel; a failed step leaves the previous
 masks, prompts and files as they were.
@@ -20,7 +23,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Iterator, List, Optional, Protocol, Tuple
 
 import numpy as np
 import torch
@@ -33,13 +36,30 @@ from ipens_plugin.formats.palette import instance_color
 from ipens_plugin.prompting.editor import PromptEditor
 from ipens_plugin.geometry.cameras import nearest_camera, pixel_in_image, point_on_ray, project_points, vertical_fov
 from ipens_plugin.viewer.viser_poses import VISER_SCALE, c2w_from_viser_pose, viser_pose_from_c2w
-from ipens_plugin.formats.prompts import KNOWN_LABELS, save_prompts
+from ipens_plugin.formats.prompts import KNOWN_LABELS, PromptSet, save_prompts
+from ipens_plugin.surface.export import ExportSettings, export_instances
+from ipens_plugin.surface.views import FieldViews
+from ipens_plugin.traits.table import write_trait_table
 
 if TYPE_CHECKING:
     from nerfstudio.viewer.viewer import Viewer
     from viser import ViserServer
 
-    from ipens_plugin.pipeline import IPENSPipeline
+    from ipens_plugin.model import IPENSModel
+
+
+class PanelHost(Protocol):
+    """What the panel needs of the pipeline that holds it (IPENSPipeline is one)."""
+
+    prompts: Optional[PromptSet]
+    model: "IPENSModel"
+
+    @property
+    def views(self) -> FieldViews: ...
+
+    def segment_and_lift(
+        self, prompts: Optional[PromptSet] = None, progress: Optional[Callable[[str, float], None]] = None
+    ) -> None: ...
 
 CUSTOM_LABEL = "custom"
 CLICK_BUTTONS = {"positive": "Positive clicks", "negative": "Negative clicks", "off": "Stop clicking"}
@@ -54,7 +74,7 @@ LOCK_WAIT_S = 60.0
 class IPENSViewerPanel(ViewerElement, ViewerControl):
     """The IPENS folder of the viewer's Control tab, and the click handler of the 3D view."""
 
-    def __init__(self, pipeline: "IPENSPipeline") -> None:
+    def __init__(self, pipeline: PanelHost) -> None:
         super().__init__(name="IPENS")
         self._pipeline = pipeline
         self.editor = PromptEditor.from_prompt_set(pipeline.prompts)
@@ -410,28 +430,18 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
         self._say(f"Saved {len(prompts.targets)} targets to {path}")
 
     def _export(self) -> None:
-        from ipens_plugin.exporters.ipens_exporters import IPENSExporter
-        from ipens_plugin.traits.cli import TraitsArgs
-        from ipens_plugin.traits.cli import run as run_traits
-
         out = Path(self._export_path.value).expanduser()
         grid = self._pipeline.model.mask_grid
         if grid.is_empty:
             raise ValueError("nothing to export yet: press Segment first")
-        assert self._viewer is not None
-        exporter = IPENSExporter(
-            load_config=Path(self._viewer.log_filename).parent / "config.yml",
-            output_dir=out,
-            overwrite=bool(self._export_replace.value),
-        )
-        if out.exists() and any(out.iterdir()) and not exporter.overwrite:
+        overwrite = bool(self._export_replace.value)
+        if out.exists() and any(out.iterdir()) and not overwrite:
             raise FileExistsError(f"{out} holds files; tick 'Replace existing export' to replace it")
-        self._show_progress("Export: rendering frames and refining depths", 0.1)
+        self._show_progress("Export: rendering frames, refining depths, writing instances", 0.1)
         with self._model_lock():
-            instances = exporter.collect(self._pipeline)
-        self._show_progress("Export: writing instances and traits", 0.7)
-        exporter.write_instances(self._pipeline, instances, out)
-        run_traits(TraitsArgs(instances=out / "instances.ply", output=out / "traits.csv", overwrite=True, quiet=True))
+            instances = export_instances(self._pipeline.views, grid, ExportSettings(), out, overwrite=overwrite)
+        self._show_progress("Export: traits", 0.8)
+        write_trait_table(out / "instances.ply", out / "traits.csv", overwrite=True, progress=False)
         self._say(f"Export done: {len(instances.points)} points, instances and traits.csv in {out}")
 
     # --- what the panel shows ------------------------------------------------------------
