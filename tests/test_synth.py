@@ -12,7 +12,7 @@ import pytest
 from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.formats.prompts import load_prompts
 from ipens_plugin.synth import generate_scene, organs
-from ipens_plugin.synth.cli import SynthArgs, main
+from ipens_plugin.synth.cli import main
 from ipens_plugin.synth.generate import SynthError, build_scene, read_surface_ply
 from ipens_plugin.synth.plant import build_plant
 
@@ -181,10 +181,11 @@ def test_cli_refuses_non_empty_output(tmp_path: Path, capsys: pytest.CaptureFixt
     out = tmp_path / "scene"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    assert main(SynthArgs(out=out, species="wheat", seed=1, frames=4, width=32, height=24)) == 2
+    argv = [str(out), "--species", "wheat", "--seed", "1", "--frames", "4", "--width", "32", "--height", "24"]
+    assert main(argv) == 2
     assert "not empty" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "mine"
-    assert main(SynthArgs(out=out, species="wheat", seed=1, frames=4, width=32, height=24, overwrite=True)) == 0
+    assert main([*argv, "--overwrite"]) == 0
     assert not (out / "keep.txt").exists() and (out / "transforms.json").is_file()
     assert [p.name for p in tmp_path.iterdir()] == ["scene"]
     with pytest.raises(SynthError, match="species"):

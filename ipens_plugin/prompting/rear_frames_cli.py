@@ -16,6 +16,7 @@ from typing import Annotated, Literal, Optional, Sequence
 import tyro
 from tqdm import tqdm
 
+from ipens_plugin.cli import run_command
 from ipens_plugin.formats.dataset import DatasetError, load_dataset_frames
 from ipens_plugin.prompting.rear_frames import DEFAULT_MAX_SIDE_PX, DEFAULT_RELATIVE, DEFAULT_THRESHOLD, find_rear_frames
 
@@ -76,12 +77,8 @@ def run(args: RearFramesArgs) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = tyro.cli(RearFramesArgs, args=argv, description=__doc__)
-    try:
-        return run(args)
-    except (DatasetError, FileNotFoundError, ValueError) as err:
-        print(f"ipens-rear-frames: error: {err}", file=sys.stderr)
-        return 2
+    errors = (DatasetError, FileNotFoundError, ValueError)
+    return run_command("ipens-rear-frames", RearFramesArgs, run, errors, argv, __doc__)
 
 
 def entrypoint() -> None:

@@ -6,16 +6,17 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Optional, Sequence
 
 import tyro
 
+from ipens_plugin.cli import run_command
 from ipens_plugin.synth.generate import SynthError, generate_scene
 
 
 @dataclass
 class SynthArgs:
-    """Render a procedural potted rice or wheat plant with ground truth (CONTRACTS §6)."""
+    """Render a procedural potted rice or wheat plant with ground truth (docs/formats.md §6)."""
 
     out: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="OUT")]
     """Output folder (must be empty or absent unless --overwrite)."""
@@ -32,20 +33,20 @@ class SynthArgs:
     """Replace a non-empty OUT."""
 
 
-def main(args: SynthArgs) -> int:
+def run(args: SynthArgs) -> int:
     start = time.perf_counter()
-    try:
-        generate_scene(args.out, args.species, args.seed, args.frames, args.width, args.height,
-                       overwrite=args.overwrite, progress=True)
-    except SynthError as err:
-        print(f"ipens-synth: error: {err}", file=sys.stderr)
-        return 2
+    generate_scene(args.out, args.species, args.seed, args.frames, args.width, args.height,
+                   overwrite=args.overwrite, progress=True)
     print(f"ipens-synth: wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
 
 
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    return run_command("ipens-synth", SynthArgs, run, (SynthError,), argv, __doc__)
+
+
 def entrypoint() -> None:
-    sys.exit(main(tyro.cli(SynthArgs)))
+    sys.exit(main())
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """`ipens-autoprompt DATA --model yolo11-seg.onnx --frames 0,30 --output prompts.json`.
 
 Runs a YOLOv11-seg model exported to ONNX on the key frames of a dataset and writes the
-positive-negative-positive prompts of every detected instance (CONTRACTS §2).
+positive-negative-positive prompts of every detected instance (docs/formats.md §2).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import cv2
 import tyro
 from tqdm import tqdm
 
+from ipens_plugin.cli import run_command
 from ipens_plugin.prompting.autoprompt.generate import prompts_from_detections
 from ipens_plugin.prompting.autoprompt.yolo_onnx import Detection, ModelError, YoloSegModel
 from ipens_plugin.formats.dataset import DatasetError, load_dataset_frames
@@ -114,7 +115,7 @@ def run(args: AutopromptArgs) -> int:
     )
     if not prompts.targets:
         raise AutopromptError(f"no instance above --conf {args.conf} on frames {args.frames}; nothing written")
-    # The written document must load as a prompts file of this dataset (CONTRACTS §2).
+    # The written document must load as a prompts file of this dataset (docs/formats.md §2).
     parse_prompts(prompts_to_dict(prompts), dataset.file_paths, dataset.sizes_wh)
     save_prompts(args.output, prompts)
     per_frame = ", ".join(f"frame {i}: {counts[i]}" for i in frames)
@@ -123,12 +124,8 @@ def run(args: AutopromptArgs) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = tyro.cli(AutopromptArgs, args=argv, description=__doc__)
-    try:
-        return run(args)
-    except (AutopromptError, ModelError, DatasetError, PromptError) as err:
-        print(f"ipens-autoprompt: error: {err}", file=sys.stderr)
-        return 2
+    errors = (AutopromptError, ModelError, DatasetError, PromptError)
+    return run_command("ipens-autoprompt", AutopromptArgs, run, errors, argv, __doc__)
 
 
 def entrypoint() -> None:
