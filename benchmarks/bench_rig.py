@@ -6,7 +6,7 @@ alignment, scale error, and seconds):
   blurred, key frames at 6 fps (the sharp ones), scale from --orbit-radius;
 - synth-large: the same at a larger size (default 120 key frames at 640x480, the paper's 20 s at
   6 fps), for the processing time;
-- box-depth: the ray-cast room (`ipens_plugin.rig.boxscene`) as a RealSense recording with
+- box-depth: the ray-cast room (`ipens_plugin.synth.boxscene`) as a RealSense recording with
   depth, scale from the depth stream (the generator has no depth).
 Targets (issue 8): all frames registered, median rotation error <= 1 deg, median translation
 error <= 2 % of the orbit radius, scale within 2 %.
@@ -26,9 +26,11 @@ import cv2
 import numpy as np
 
 from ipens_plugin.formats.dataset import load_dataset_frames
-from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
 from ipens_plugin.rig.geometry import compare_poses, fit_circle_3d
 from ipens_plugin.rig.process import ProcessOptions, process
+from ipens_plugin.rig.realsense import write_recording
+from ipens_plugin.synth.boxscene import BoxScene, orbit_c2w_gl, render
+from ipens_plugin.synth.generate import generate_scene
 
 
 def write_video(path: Path, frames, fps: float, blur_every_other: bool) -> None:
@@ -74,8 +76,6 @@ def report(name: str, out: Path, truth_c2w: np.ndarray, n_truth: int, seconds: f
 
 
 def synth_case(name: str, work: Path, frames: int, width: int, height: int, threads: int) -> dict:
-    from ipens_plugin.synth.generate import generate_scene
-
     t = time.perf_counter()
     scene = generate_scene(work / f"{name}-scene", "rice", 0, frames, width, height)
     gen_s = time.perf_counter() - t
@@ -95,8 +95,6 @@ def synth_case(name: str, work: Path, frames: int, width: int, height: int, thre
 
 
 def box_depth_case(work: Path, frames: int, width: int, height: int, threads: int) -> dict:
-    from ipens_plugin.rig.realsense import write_recording
-
     f = 0.8 * width
     poses = orbit_c2w_gl(frames, 30.0, 15.0)
     views = [render(BoxScene(), p, f, f, width / 2, height / 2, width, height) for p in poses]

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -47,7 +46,6 @@ import numpy as np
 from ipens_plugin.compat import flush_denormals  # noqa: E402
 
 flush_denormals()  # before torch's first parallel operation (renders slow down ~10x otherwise)
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trained_scene import scene, trained_pipeline  # noqa: E402
 from bench_lifting import prompts_for_all_instances  # noqa: E402
 
@@ -57,7 +55,7 @@ from ipens_plugin.surface.frame_surface import FrameSurface  # noqa: E402
 from ipens_plugin.lifting.lift import assign_instances  # noqa: E402
 
 from ipens_plugin.formats.prompts import PromptSet, load_prompts  # noqa: E402
-from ipens_plugin.segmenters.residual import ResidualConfig  # noqa: E402
+from ipens_plugin.segmenters.residual import DEFAULT_KERNEL_SIZE, ResidualConfig  # noqa: E402
 from ipens_plugin.segmenters.base import FrameLabels  # noqa: E402
 from ipens_plugin.segmenters.frames import DatasetFrameSource  # noqa: E402
 from ipens_plugin.formats.label_images import read_label_png  # noqa: E402
@@ -151,7 +149,7 @@ def run_scene(species: str, seed: int, frames: int, sam2_reason: Optional[str], 
     labels = segmenter.segment(source, prompts)
     per_frame = (time.perf_counter() - start) / len(dataset)
     rows.append(("weightfree", per_frame_ious(labels, gt, prompts), per_frame))
-    residual = ResidualConfig()
+    residual = ResidualConfig(kernel_size=DEFAULT_KERNEL_SIZE)
     start = time.perf_counter()
     cleaned = residual.apply_all(labels)
     rows.append(("weightfree+residual", per_frame_ious(cleaned, gt, prompts), per_frame + (time.perf_counter() - start) / len(dataset)))
@@ -247,7 +245,7 @@ def run_field_ceiling(species: str, seed: int, frames: int, steps: int) -> None:
     _, _, classes, _, _ = load_truth(data)
     pipeline.config.segmenter = "masks"
     pipeline.config.masks_dir = data / "gt" / "masks"
-    pipeline.config.lifting = "linear"
+    pipeline.config.lifting.method = "linear"
     pipeline.segment_and_lift(prompts_for_all_instances(data, classes))
     start = time.perf_counter()
     rendered = {i: rendered_grid_labels(pipeline, i, WeightFreeConfig().min_opacity) for i in range(len(dataset))}

@@ -2,7 +2,7 @@
 
 The SfM cases run pycolmap for real on small rendered orbits (24 frames at 320x240): the team's
 scene generator (`ipens_plugin.synth`, rendered as a video) for the pose and scale targets, and
-a ray-cast textured room (`ipens_plugin.rig.boxscene`, exact depth) for RealSense recordings.
+a ray-cast textured room (`ipens_plugin.synth.boxscene`, exact depth) for RealSense recordings.
 """
 
 from __future__ import annotations
@@ -18,11 +18,9 @@ import pycolmap
 import pytest
 
 from ipens_plugin.formats.dataset import load_dataset_frames
-from ipens_plugin.rig.boxscene import BoxScene, orbit_c2w_gl, render
 from ipens_plugin.rig.cli import main
 from ipens_plugin.rig.errors import RigError
-from ipens_plugin.rig.frames import RawFrame, select_keyframes, sharpness, window_of
-from ipens_plugin.rig.marker import detect_markers, marker_scale
+from ipens_plugin.rig.frames import select_keyframes, sharpness, window_of
 from ipens_plugin.rig.geometry import (
     Similarity,
     c2w_gl_to_w2c_cv,
@@ -34,7 +32,12 @@ from ipens_plugin.rig.geometry import (
     umeyama,
     w2c_cv_to_c2w_gl,
 )
+from ipens_plugin.rig.marker import detect_markers, marker_scale
+from ipens_plugin.rig.realsense import write_recording
 from ipens_plugin.rig.sfm import orbit_pairs
+from ipens_plugin.rig.sources import RawFrame
+from ipens_plugin.synth.boxscene import BoxScene, orbit_c2w_gl, render
+from ipens_plugin.synth.generate import generate_scene
 
 W, H, F = 320, 240, 260.0
 N_VIEWS = 24
@@ -187,9 +190,8 @@ def write_video(path: Path, frames, fps: float) -> None:
 def synth_video_run(tmp_path_factory):
     """An ipens-synth rice scene (24 views, 320x240, cm) as a 12 fps video, every other frame blurred;
     processed at 6 fps with the true orbit radius as the scale source."""
-    generate = pytest.importorskip("ipens_plugin.synth.generate")
     tmp = tmp_path_factory.mktemp("synth")
-    scene = generate.generate_scene(tmp / "scene", "rice", 0, N_VIEWS, W, H)
+    scene = generate_scene(tmp / "scene", "rice", 0, N_VIEWS, W, H)
     truth = load_dataset_frames(scene)
     images = [cv2.imread(str(truth.image_path(k))) for k in range(len(truth))]
     video = []
@@ -237,8 +239,6 @@ def test_nerfstudio_reads_the_dataset(synth_video_run):
 
 def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
     """A RealSense recording (software device) with depth in metres: metric scale without any option."""
-    from ipens_plugin.rig.realsense import write_recording
-
     poses, frames, depths = box_orbit
     rec = tmp_path / "orbit.db3"
     write_recording(rec, frames, [d / 100.0 for d in depths], F, F, W / 2, H / 2, fps=6)

@@ -6,15 +6,17 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional, Sequence, Union
 
 import tyro
 from tqdm import tqdm
 from typing_extensions import Annotated
 
+from ipens_plugin.cli import run_command
 from ipens_plugin.rig.errors import RigError
-from ipens_plugin.rig.frames import BAG_SUFFIXES
 from ipens_plugin.rig.process import ProcessOptions, process
+from ipens_plugin.rig.realsense import connected_devices, record_bag
+from ipens_plugin.rig.sources import BAG_SUFFIXES
 
 
 @dataclass
@@ -34,8 +36,6 @@ class Capture:
     overwrite: bool = False
 
     def run(self) -> None:
-        from ipens_plugin.rig.realsense import connected_devices, record_bag
-
         out = self.out if self.out.suffix.lower() in BAG_SUFFIXES else self.out.with_name(self.out.name + ".db3")
         if out.exists() and not self.overwrite:
             raise RigError(f"{out} exists; pass --overwrite to replace it")
@@ -85,14 +85,8 @@ Command = Union[
 ]
 
 
-def main(argv: Optional[list] = None) -> int:
-    command = tyro.cli(Command, args=argv, description=__doc__)
-    try:
-        command.run()
-    except RigError as exc:
-        print(f"ipens-rig: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    return run_command("ipens-rig", Command, lambda command: command.run(), (RigError,), argv, __doc__)
 
 
 def entrypoint() -> None:

@@ -10,7 +10,7 @@ high-contrast marker in it is not mistaken for a blurred or a sharp one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, List, Optional
 
@@ -18,54 +18,12 @@ import cv2
 import numpy as np
 
 from ipens_plugin.rig.errors import RigError
+from ipens_plugin.rig.realsense import open_bag
+from ipens_plugin.rig.sources import BAG_SUFFIXES, CaptureSource, RawFrame
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-BAG_SUFFIXES = (".bag", ".db3")
-"""RealSense recordings: ROS1 .bag (librealsense < 2.56) and ROS2 .db3 (2.56+)."""
 SHARPNESS_MAX_WIDTH_PX = 640
 """Sharpness is measured on a copy at most this wide: cheaper, and less sensitive to sensor noise."""
-
-
-@dataclass
-class RawFrame:
-    """One decoded frame of a source."""
-
-    index: int
-    """0-based position in the source."""
-    time_s: Optional[float]
-    """Seconds since the first frame; None for an image folder without a known rate."""
-    bgr: np.ndarray
-    """[H, W, 3] uint8, OpenCV channel order."""
-    depth_m: Optional[np.ndarray] = None
-    """[H, W] float32 metres, aligned to the colour image; 0 = no depth. Only from a .bag."""
-
-
-@dataclass
-class ColourIntrinsics:
-    """Factory intrinsics of the colour stream of a .bag, in pixels of the colour image."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    model: str
-    coeffs: List[float]
-
-
-@dataclass
-class FrameSource:
-    """An opened input: what it is, its rate if known, and a way to iterate its frames once."""
-
-    kind: str
-    """"bag", "video" or "images"."""
-    path: Path
-    fps: Optional[float]
-    n_frames: Optional[int]
-    frames: Callable[[], Iterator[RawFrame]] = field(repr=False)
-    intrinsics: Optional[ColourIntrinsics] = None
-    has_depth: bool = False
 
 
 def _grey_small(bgr: np.ndarray) -> np.ndarray:
@@ -89,7 +47,7 @@ def normalised_sharpness(bgr: np.ndarray) -> float:
     return float(cv2.Laplacian(grey, cv2.CV_32F).var() / max(float(grey.var()), 1e-6))
 
 
-def open_video(path: Path) -> FrameSource:
+def open_video(path: Path) -> CaptureSource:
     """A video file through cv2.VideoCapture; fails now (not mid-way) if it cannot be decoded."""
     cap = cv2.VideoCapture(str(path))
     ok, first = cap.read() if cap.isOpened() else (False, None)
@@ -114,10 +72,10 @@ def open_video(path: Path) -> FrameSource:
         finally:
             cap.release()
 
-    return FrameSource(kind="video", path=path, fps=fps, n_frames=count or None, frames=frames)
+    return CaptureSource(kind="video", path=path, fps=fps, n_frames=count or None, frames=frames)
 
 
-def open_image_folder(path: Path, source_fps: Optional[float]) -> FrameSource:
+def open_image_folder(path: Path, source_fps: Optional[float]) -> CaptureSource:
     """The images of a folder in name order; `source_fps` (if known) lets key frames be taken at a rate."""
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     if not files:
@@ -134,10 +92,10 @@ def open_image_folder(path: Path, source_fps: Optional[float]) -> FrameSource:
             shape = bgr.shape
             yield RawFrame(index=k, time_s=None if source_fps is None else k / source_fps, bgr=bgr)
 
-    return FrameSource(kind="images", path=path, fps=source_fps, n_frames=len(files), frames=frames)
+    return CaptureSource(kind="images", path=path, fps=source_fps, n_frames=len(files), frames=frames)
 
 
-def open_source(path: Path, source_fps: Optional[float] = None) -> FrameSource:
+def open_source(path: Path, source_fps: Optional[float] = None) -> CaptureSource:
     """Open a RealSense recording (.bag/.db3), a video file or an image folder by what `path` is."""
     path = Path(path)
     if not path.exists():
@@ -145,8 +103,6 @@ def open_source(path: Path, source_fps: Optional[float] = None) -> FrameSource:
     if path.is_dir():
         return open_image_folder(path, source_fps)
     if path.suffix.lower() in BAG_SUFFIXES:
-        from ipens_plugin.rig.realsense import open_bag
-
         return open_bag(path)
     source = open_video(path)
     if source_fps is not None:

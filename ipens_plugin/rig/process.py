@@ -27,9 +27,10 @@ from tqdm import tqdm
 from ipens_plugin.formats.atomic import replace_directory
 from ipens_plugin.geometry.units import DEFAULT_UNITS, units_per_metre
 from ipens_plugin.rig.errors import RigError
-from ipens_plugin.rig.frames import FrameSource, open_source, select_keyframes
+from ipens_plugin.rig.frames import open_source, select_keyframes
 from ipens_plugin.rig.geometry import Similarity, depth_scale_ratio, orbit_frame, sample_depth, w2c_cv_to_c2w_gl
 from ipens_plugin.rig.sfm import CameraGuess, SfmResult, nerfstudio_intrinsics, run_sfm
+from ipens_plugin.rig.sources import CaptureSource
 
 Units = Literal["mm", "cm", "m"]
 CameraModel = Literal["SIMPLE_RADIAL", "RADIAL", "OPENCV", "PINHOLE", "SIMPLE_PINHOLE"]
@@ -96,7 +97,7 @@ def _check_out(out: Path, overwrite: bool) -> None:
         raise RigError(f"output {out} is not empty; pass --overwrite to replace it")
 
 
-def _camera_guess(source: FrameSource, opts: ProcessOptions, width: int, height: int) -> CameraGuess:
+def _camera_guess(source: CaptureSource, opts: ProcessOptions, width: int, height: int) -> CameraGuess:
     intr = source.intrinsics
     if intr is not None and (intr.width, intr.height) == (width, height):
         if any(abs(c) > 1e-9 for c in intr.coeffs[:4]):

@@ -13,7 +13,7 @@ from typing import Iterator, Optional, Sequence
 import numpy as np
 
 from ipens_plugin.rig.errors import RigError
-from ipens_plugin.rig.frames import ColourIntrinsics, FrameSource, RawFrame
+from ipens_plugin.rig.sources import CaptureSource, ColourIntrinsics, RawFrame
 
 
 def _rs():
@@ -81,8 +81,8 @@ def record_bag(
     return n
 
 
-def open_bag(path: Path) -> FrameSource:
-    """A RealSense recording as a FrameSource: colour frames (BGR), depth aligned to colour in metres, intrinsics.
+def open_bag(path: Path) -> CaptureSource:
+    """A RealSense recording as a CaptureSource: colour frames (BGR), depth aligned to colour in metres, intrinsics.
 
     The file is opened as a playback device with real-time playback off *before* its sensors
     start, so playback waits for us and no frame is dropped (a pipeline starts in real time and
@@ -125,7 +125,7 @@ def open_bag(path: Path) -> FrameSource:
                 sensor.stop()
                 sensor.close()
 
-    return FrameSource(
+    return CaptureSource(
         kind="bag",
         path=path,
         fps=info["fps"],

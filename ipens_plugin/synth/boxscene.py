@@ -1,8 +1,9 @@
 """A tiny ray-cast test scene for the rig: a textured cube on the floor of a textured room, seen from an orbit.
 
-Independent of the scene generator (ipens_plugin.synth), it gives exact poses and exact depth
-(which the generator does not), so the SfM, depth-scale and .bag paths can be tested on their
-own. Units are whatever the caller means (tests use centimetres).
+Independent of the plant generator (`generate_scene`), it gives exact poses and exact depth
+(which the generator does not), so the SfM, depth-scale and .bag paths of `ipens_plugin.rig`
+can be tested and benchmarked on their own. Units are whatever the caller means (tests use
+centimetres).
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
-"""`generate_scene`: write one synthetic capture (CONTRACTS §1, §2, §3, §6) to a folder.
+"""`generate_scene`: write one synthetic capture (docs/formats.md §1, §2, §3, §6) to a folder.
 
 Output (all world coordinates in cm, dataset frame = world frame, z up):
     OUT/transforms.json        nerfstudio cameras (OPENCV, no distortion), "units": "cm"
     OUT/images/frame_%05d.png  RGB renders on a 360 degree orbit
     OUT/prompts.json           2 positive + 2 negative clicks per visible target on
-                               frame 0 and on the rear frame F // 2 (CONTRACTS §2)
+                               frame 0 and on the rear frame F // 2 (docs/formats.md §2)
     OUT/gt/masks/<stem>.png    uint16 instance id per pixel (0 = pot, soil, booth)
     OUT/gt/instances.json      {"units", "species", "seed", "height_cm", "trait_definitions",
                                "instances": [{"id", "class", "tiller", "traits"}]}

@@ -1,9 +1,11 @@
-"""A tiny renderer of 360° orbits around a green, asymmetric toy plant, for the rear-frame tests.
+"""A tiny renderer of 360° orbits around a green, asymmetric toy plant, for the rear-frame tests and benchmark.
 
 Leaves are 3D curves drawn as tapering strokes, far to near (painter's order), above a brown
 pot; the camera circles the plant at a fixed height, frame i at azimuth 360·i/F, looking at
 the plant. Walls are either plain (the paper's booth) or a random colourful panorama that
-turns with the camera (a textured background as structure from motion needs).
+turns with the camera (a textured background as structure from motion needs). Unlike
+`generate_scene` it is fast at 1280x720 and gives no ground truth beyond the azimuth of
+each frame.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Every builder takes a `numpy.random.Generator` (and the species where it matters) and
 returns an `OrganMesh`: triangle mesh in centimetres plus the traits a perfect
-measurement would give (CONTRACTS §5 keys):
+measurement would give (docs/formats.md §5 keys):
 
 - `make_leaf(rng, species, base=..., azimuth=...)`: a ribbon along a curved, drooping,
   slightly twisted midrib, width tapering to a pointed tip. Traits: `length` (midrib arc
