@@ -7,12 +7,12 @@ Prints
    for the paper's whole-frame SSIM (`region="full"`);
 2. for 120 frames at 1280x720: wall time of `find_rear_frames` (target <= 3 s on 2 cores),
    and, in the same run over the same files, a serial full-resolution SSIM of every frame
-   and its mirror against the reference (OpenCV/numpy SSIM of this package and
-   scikit-image's), with the speed-up ratio (target >= 10x).
+   and its mirror against the reference (scikit-image's SSIM), with the speed-up ratio
+   (target >= 10x).
 
-The 1280x720 frames come from the local orbit renderer of the tests (textured walls with
-fine noise, so PNG decoding costs what it costs on real photos); the generator is too slow
-at that size to be part of a benchmark.
+The 1280x720 frames come from the toy-plant orbit renderer `ipens_plugin.synth.orbit_render`
+(textured walls with fine noise, so PNG decoding costs what it costs on real photos); the
+generator is too slow at that size to be part of a benchmark.
 
     .venv/bin/python benchmarks/bench_rear_frames.py [--seeds 0] [--width 320 --height 240]
 """
@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 from typing import List, Tuple
@@ -30,12 +29,10 @@ from typing import List, Tuple
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-from orbit_render import render_orbit  # noqa: E402
-
-from ipens_plugin.formats.dataset import load_dataset_frames  # noqa: E402
-from ipens_plugin.prompting.rear_frames import find_rear_frames, ssim, to_grey  # noqa: E402
+from ipens_plugin.formats.dataset import load_dataset_frames
+from ipens_plugin.prompting.rear_frames import find_rear_frames, to_grey
+from ipens_plugin.synth.generate import generate_scene
+from ipens_plugin.synth.orbit_render import render_orbit
 
 
 def centre_deg(first: int, last: int, reference: int, n: int) -> float:
@@ -48,8 +45,6 @@ def error_deg(angle: float) -> float:
 
 
 def accuracy(cache: Path, seeds: List[int], width: int, height: int) -> None:
-    from ipens_plugin.synth.generate import generate_scene
-
     print(f"== Accuracy on ipens-synth orbits ({width}x{height}, textured walls), reference frame 0")
     print(f"{'scene':<26} {'region':<6} {'first..last':>12} {'frames':>6} {'centre':>8} {'error':>7}")
     worst = {"plant": 0.0, "full": 0.0}
@@ -77,7 +72,7 @@ def accuracy(cache: Path, seeds: List[int], width: int, height: int) -> None:
     print(f"worst centre error: plant {worst['plant']:.1f}° (target <= 15°), paper's whole-frame {worst['full']:.1f}°")
 
 
-def serial_full_resolution(paths: List[Path], use_skimage: bool) -> Tuple[float, float]:
+def serial_full_resolution(paths: List[Path]) -> Tuple[float, float]:
     """(wall, CPU) seconds of the naive method: read, grey, SSIM of frame and mirror at full
     size, one frame after the other."""
     from skimage.metrics import structural_similarity
@@ -87,11 +82,8 @@ def serial_full_resolution(paths: List[Path], use_skimage: bool) -> Tuple[float,
     for p in paths:
         g = to_grey(cv2.imread(str(p)))
         m = np.ascontiguousarray(g[:, ::-1])
-        if use_skimage:
-            kw = dict(gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0)
-            _ = structural_similarity(ref, m, **kw) - structural_similarity(ref, g, **kw)
-        else:
-            _ = ssim(ref, m) - ssim(ref, g)
+        kw = dict(gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0)
+        _ = structural_similarity(ref, m, **kw) - structural_similarity(ref, g, **kw)
     return time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -111,12 +103,9 @@ def speed(cache: Path, repeats: int) -> None:
             walls.append(time.perf_counter() - t0)
             cpus.append(time.process_time() - c0)
         fast, fast_cpu = statistics.median(walls), statistics.median(cpus)
-        own, own_cpu = serial_full_resolution(paths, use_skimage=False)
-        skim, skim_cpu = serial_full_resolution(paths, use_skimage=True)
+        skim, skim_cpu = serial_full_resolution(paths)
         print(f"[{ext}] find_rear_frames: {fast:.2f} s wall, {fast_cpu:.2f} s CPU (median of {repeats}; target <= 3 s), "
               f"rear {rear.first}..{rear.last}, centre {centre_deg(rear.first, rear.last, 0, 120):.1f}°")
-        print(f"[{ext}] serial full-resolution SSIM, this package's: {own:.2f} s wall, {own_cpu:.2f} s CPU "
-              f"-> ratio {own / fast:.1f}x wall, {own_cpu / fast_cpu:.1f}x CPU")
         print(f"[{ext}] serial full-resolution SSIM, scikit-image:   {skim:.2f} s wall, {skim_cpu:.2f} s CPU "
               f"-> ratio {skim / fast:.1f}x wall, {skim_cpu / fast_cpu:.1f}x CPU (target >= 10x)")
 

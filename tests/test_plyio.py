@@ -1,4 +1,4 @@
-"""CONTRACTS §4 instance export: round trips, atomic replacement, foreign readers, CloudCompare fields."""
+"""Instance export (docs/formats.md §4): round trips, atomic replacement, foreign readers, CloudCompare fields."""
 
 from __future__ import annotations
 
@@ -178,5 +178,8 @@ def test_truncated_and_garbage_files_fail_clearly(tmp_path: Path) -> None:
     (tmp_path / "junk.ply").write_text("hello")
     with pytest.raises(PlyError, match="not a PLY"):
         read_labelled_cloud(tmp_path / "junk.ply")
+    (tmp_path / "photo.ply").write_bytes(b"\xff\xd8\xff\xe0 a JPEG renamed\n\x00\x01")
+    with pytest.raises(PlyError, match="not a PLY"):
+        read_labelled_cloud(tmp_path / "photo.ply")
     with pytest.raises(PlyError, match="no such"):
         read_labelled_cloud(tmp_path / "missing.ply")

@@ -1,6 +1,6 @@
 """The SSIM rear-frame finder (paper Algorithm 2) on plain and textured backgrounds.
 
-Plain walls: orbits rendered here by tests/orbit_render.py (the paper's booth). Textured
+Plain walls: orbits rendered by ipens_plugin/synth/orbit_render.py (the paper's booth). Textured
 walls: the team's scene generator (ipens_plugin.synth), whose booth has colour-noise walls
 for structure from motion, plus the textured variant of the local renderer.
 """
@@ -8,29 +8,25 @@ for structure from motion, plus the textured variant of the local renderer.
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-from skimage.filters import threshold_otsu
 from skimage.metrics import structural_similarity
 
-sys.path.insert(0, str(Path(__file__).parent))
-from orbit_render import circular_centre_deg, render_orbit  # noqa: E402
-
-from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts  # noqa: E402
-from ipens_plugin.prompting.rear_frames import (  # noqa: E402
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts
+from ipens_plugin.prompting.rear_frames import (
     RearFrames,
+    SmallFrame,
     batch_ssim,
     excess_green,
     find_rear_frames,
-    otsu_threshold,
     rear_frames_without_prompts,
     select_rear_frames,
-    ssim,
+    ssim_map,
+    vegetation_masks,
 )
-from ipens_plugin.prompting.rear_frames_cli import main as rear_main  # noqa: E402
+from ipens_plugin.prompting.rear_frames_cli import main as rear_main
+from ipens_plugin.synth.orbit_render import circular_centre_deg, render_orbit
 
 
 def run_centre_deg(rear: RearFrames, n_frames: int) -> float:
@@ -52,8 +48,9 @@ def test_ssim_matches_scikit_image():
     ref, full_map = structural_similarity(
         a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, full=True
     )
-    assert abs(ssim(a, b) - ref) < 1e-4
-    assert ssim(a, a) == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose(ssim_map(a, b), full_map, atol=1e-4)
+    assert float(ref) == pytest.approx(float(full_map[5:-5, 5:-5].mean()), abs=1e-6)  # its mean skips the window border
+    np.testing.assert_allclose(ssim_map(a, a), 1.0, atol=1e-5)
     stack = np.stack([b, a, b[:, ::-1]], axis=-1)
     batched = batch_ssim(a, stack)
     assert batched[0] == pytest.approx(float(full_map.mean()), abs=1e-4)
@@ -65,18 +62,33 @@ def test_ssim_matches_scikit_image():
     assert batched[2] == pytest.approx(float(mirrored.mean()), abs=1e-4)
     many = np.repeat(stack[:, :, :1], 530, axis=2)  # more than OpenCV's 512 channels
     assert np.allclose(batch_ssim(a, many), batched[0], atol=1e-6)
+    # silhouettes smaller than the 11-pixel window, which scikit-image refuses
+    small = a[:9, :16]
+    with pytest.raises(ValueError):
+        structural_similarity(small, small, gaussian_weights=True, sigma=1.5, data_range=1.0)
+    tiny = batch_ssim(small, np.stack([small, b[:9, :16]], axis=-1))
+    assert tiny[0] == pytest.approx(1.0, abs=1e-5) and tiny[1] < 0.9
 
 
-def test_excess_green_and_otsu():
+def test_excess_green_and_vegetation_masks():
     bgr = np.array([[[40, 160, 50], [120, 120, 120], [60, 80, 200]]], np.uint8)
     exg = excess_green(bgr)[0]
     assert exg[0] == pytest.approx((2 * 160 - 50 - 40) / 250, abs=1e-4)
     assert exg[1] == pytest.approx(0.0, abs=1e-4) and exg[2] < 0
+    # a plant (excess green ~0.4) in front of grey walls (~-0.1), one Otsu threshold over all frames
     rng = np.random.default_rng(1)
-    values = np.concatenate([rng.normal(-0.1, 0.03, 5000), rng.normal(0.4, 0.05, 800)])
-    t = otsu_threshold(values)
-    assert 0.0 < t < 0.3
-    assert abs(t - threshold_otsu(values)) < 0.01
+    plants = [np.zeros((40, 60), bool) for _ in range(3)]
+    for k, plant in enumerate(plants):
+        plant[10:30, 20 + 5 * k : 35 + 5 * k] = True
+    exg_frames = [np.where(p, rng.normal(0.4, 0.05, p.shape), rng.normal(-0.1, 0.03, p.shape)) for p in plants]
+    frames = [SmallFrame(grey=np.zeros(e.shape, np.float32), exg=e.astype(np.float32)) for e in exg_frames]
+    masks = vegetation_masks(frames)
+    assert masks is not None
+    for mask, plant in zip(masks, plants):
+        np.testing.assert_array_equal(mask, plant)
+    # walls alone: the threshold falls below MIN_VEGETATION_EXG, nothing to separate
+    walls = [SmallFrame(grey=f.grey, exg=rng.normal(-0.1, 0.02, f.exg.shape).astype(np.float32)) for f in frames]
+    assert vegetation_masks(walls) is None
 
 
 def test_select_rear_frames_keeps_the_run_around_the_peak_and_wraps():

@@ -31,7 +31,20 @@ _PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
 class MultiPlaneEncoding(nn.Module):
-    """Features of points in [-1, 1]^3: per resolution, the product of three bilinear plane lookups."""
+    """Features of points in [-1, 1]^3: per resolution, the product of three bilinear plane lookups.
+
+    nerfstudio's `TriplaneEncoding(reduce="product")` is one resolution of the same lookup (one
+    `grid_sample` over the three planes; given the same planes its features are identical, and
+    three of them ran as fast as this: 0.45 vs 0.47 s best of 15 forward + backward passes of
+    131072 points at resolutions 64/128/256, 8 channels, 2 busy cores of an Intel Xeon). It is
+    not used because it initialises the planes with 0.1 * N(0, 1), so the product starts near
+    zero (mean |feature| 1.5e-4) with random signs and each plane's gradient is scaled by the
+    other two, where these planes start uniform in [0.1, 0.5] (products in [0.001, 0.125], as
+    K-Planes initialises products); because it renames the parameters (`plane_coef` for
+    `planes.N`), so fields trained so far would no longer load; and because several resolutions
+    would still need this wrapper. Its padding is fixed to zeros, which would not matter here
+    (contracted positions stay inside the scene planes).
+    """
 
     def __init__(self, resolutions: Sequence[int], channels: int, padding_mode: str = "border") -> None:
         super().__init__()

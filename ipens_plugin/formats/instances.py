@@ -1,24 +1,27 @@
-"""Instance export files (CONTRACTS §4): write and read labelled point clouds.
+"""Instance export files (docs/formats.md §4): write and read labelled point clouds.
 
 `OUT/instances.ply` keeps the radiance-field colours of every point (it is the
 plant as captured, with an `instance` and a `score` field per point); the
 per-target files `OUT/instances/<id>_<label>.ply` and the `color` entries of
 `OUT/instances.json` carry each target's own instance colour from
-`ipens_plugin.formats.palette.instance_color` (the viewer's colours too), so that loading the folder in a viewer shows the organs apart.
+`ipens_plugin.formats.palette.instance_color` (the viewer's colours too), so
+that loading the folder in a viewer shows the organs apart.
 
-All coordinates are in the dataset frame and units. PLY I/O is plain numpy: a
-binary little-endian writer, and a reader for binary (either endianness) and
-ASCII vertex data as written by Open3D, trimesh, CloudCompare and this module.
+All coordinates are in the dataset frame and units. PLY I/O is plyfile's: binary
+little-endian output, and input in ASCII or binary (either endianness) as written by
+Open3D, trimesh, CloudCompare and this module; its errors become `PlyError`s naming the file.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import re
 from pathlib import Path
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
+from plyfile import PlyData, PlyElement, PlyElementParseError, PlyHeaderParseError, PlyListProperty
 
 from ipens_plugin.formats.atomic import atomic_directory, atomic_write_bytes
 from ipens_plugin.formats.palette import instance_color
@@ -39,15 +42,6 @@ INSTANCE_FIELD_NAMES = (
 )
 """Accepted names of the per-point instance field, in order of preference (compared case-insensitively)."""
 SCORE_FIELD_NAMES = ("score", "scalar_score")
-
-_PLY_TYPES: Dict[str, str] = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-_NP_TO_PLY: Dict[str, str] = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
-                              "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
 
 
 class PlyError(ValueError):
@@ -84,125 +78,58 @@ def safe_label(label: str) -> str:
 def write_ply_vertices(path: Path, fields: Sequence[Tuple[str, np.ndarray]]) -> None:
     """Write a binary little-endian PLY with one `vertex` element; each field is (name, [N] array).
 
-    The array dtypes decide the PLY types (float32, uint8, int32, ...). Written atomically.
+    The array dtypes decide the PLY types (float32 -> float, uint8 -> uchar, int32 -> int, ...).
+    Written atomically.
     """
     if not fields:
         raise ValueError("write_ply_vertices needs at least one field")
     n = len(fields[0][1])
-    dtype = []
-    for name, arr in fields:
-        arr = np.asarray(arr)
+    arrays = [(name, np.asarray(arr)) for name, arr in fields]
+    for name, arr in arrays:
         if arr.ndim != 1 or len(arr) != n:
             raise ValueError(f"field {name!r} has shape {arr.shape}, expected ({n},)")
-        code = arr.dtype.newbyteorder("<").str.lstrip("<>|=")
-        if code not in _NP_TO_PLY:
-            raise ValueError(f"field {name!r} has unsupported dtype {arr.dtype}")
-        dtype.append((name, "<" + code))
-    record = np.empty(n, dtype=dtype)
-    for name, arr in fields:
+    record = np.empty(n, dtype=[(name, arr.dtype.newbyteorder("<")) for name, arr in arrays])
+    for name, arr in arrays:
         record[name] = arr
-    header = ["ply", "format binary_little_endian 1.0", "comment written by ipens_plugin.formats.instances",
-              f"element vertex {n}"]
-    header += [f"property {_NP_TO_PLY[np.dtype(t).str.lstrip('<>|=')]} {name}" for name, t in dtype]
-    header.append("end_header")
-    atomic_write_bytes(Path(path), ("\n".join(header) + "\n").encode("ascii") + record.tobytes())
+    ply = PlyData([PlyElement.describe(record, "vertex")], text=False, byte_order="<",
+                  comments=["written by ipens_plugin.formats.instances"])
+    buffer = io.BytesIO()
+    ply.write(buffer)
+    atomic_write_bytes(Path(path), buffer.getvalue())
 
 
 def read_ply_vertices(path: Path) -> Dict[str, np.ndarray]:
-    """Read the `vertex` element of a PLY file (binary or ASCII) as {property name: [N] array}.
+    """Read the `vertex` element of a PLY file (ASCII or binary, either endianness) as
+    {property name: [N] array in native byte order}.
 
     Other elements (faces, edges) are skipped. List properties on the vertex element are refused.
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
+        # Memory-mapped: plyfile's other binary path reads row by row. The fields are copied out.
+        ply = PlyData.read(path, mmap="c")
     except OSError as err:
         raise PlyError(f"{path}: cannot read ({err.strerror})") from err
-    if not data.startswith(b"ply"):
-        raise PlyError(f"{path}: not a PLY file")
-    end = data.find(b"end_header")
-    if end < 0:
-        raise PlyError(f"{path}: PLY header has no end_header")
-    body_start = data.find(b"\n", end) + 1
-    header_lines = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt = None
-    elements: List[Tuple[str, int, List[Tuple[str, ...]]]] = []
-    for line in header_lines:
-        parts = line.split()
-        if not parts:
-            continue
-        if parts[0] == "format":
-            fmt = parts[1]
-        elif parts[0] == "element":
-            elements.append((parts[1], int(parts[2]), []))
-        elif parts[0] == "property":
-            if not elements:
-                raise PlyError(f"{path}: property before any element")
-            elements[-1][2].append(tuple(parts[1:]))
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise PlyError(f"{path}: unsupported PLY format {fmt!r}")
-    names = [e[0] for e in elements]
-    if "vertex" not in names:
+    except UnicodeDecodeError as err:  # e.g. an image renamed .ply: PLY headers are ASCII
+        raise PlyError(f"{path}: not a PLY file (non-ASCII bytes where PLY has text)") from err
+    except PlyHeaderParseError as err:
+        if err.message == "expected 'ply'":
+            raise PlyError(f"{path}: not a PLY file") from err
+        raise PlyError(f"{path}: bad PLY header ({err})") from err
+    except PlyElementParseError as err:
+        if err.message == "early end-of-file":
+            raise PlyError(f"{path}: truncated PLY ({err})") from err
+        raise PlyError(f"{path}: bad PLY data ({err})") from err
+    if "vertex" not in ply:
         raise PlyError(f"{path}: PLY has no vertex element")
-    for name, _, props in elements:
-        for p in props:
-            if p[0] != "list" and p[0] not in _PLY_TYPES:
-                raise PlyError(f"{path}: element {name} has unknown property type {p[0]!r}")
-    if fmt == "ascii":
-        return _read_ascii_vertices(path, data[body_start:], elements)
-    order = "<" if fmt == "binary_little_endian" else ">"
-    offset = body_start
-    for name, count, props in elements:
-        if name == "vertex":
-            if any(p[0] == "list" for p in props):
-                raise PlyError(f"{path}: vertex element has list properties")
-            dtype = np.dtype([(p[-1], order + _PLY_TYPES[p[0]]) for p in props])
-            needed = dtype.itemsize * count
-            if len(data) - offset < needed:
-                raise PlyError(f"{path}: truncated PLY ({len(data) - offset} bytes of vertex data, need {needed})")
-            record = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
-            return {p[-1]: record[p[-1]].astype(record.dtype[p[-1]].newbyteorder("=")) for p in props}
-        offset = _skip_binary_element(data, offset, count, props, order, path)
-    raise PlyError(f"{path}: PLY has no vertex element")  # unreachable: checked above
-
-
-def _skip_binary_element(data: bytes, offset: int, count: int, props: List[Tuple[str, ...]], order: str,
-                         path: Path) -> int:
-    """Byte offset after a binary element that precedes the vertex element (rare; list props walked row by row)."""
-    if not any(p[0] == "list" for p in props):
-        return offset + count * sum(np.dtype(_PLY_TYPES[p[0]]).itemsize for p in props)
-    for _ in range(count):
-        for p in props:
-            if p[0] == "list":
-                count_dt = np.dtype(order + _PLY_TYPES[p[1]])
-                k = int(np.frombuffer(data, dtype=count_dt, count=1, offset=offset)[0])
-                offset += count_dt.itemsize + k * np.dtype(_PLY_TYPES[p[2]]).itemsize
-            else:
-                offset += np.dtype(_PLY_TYPES[p[0]]).itemsize
-            if offset > len(data):
-                raise PlyError(f"{path}: truncated PLY")
-    return offset
-
-
-def _read_ascii_vertices(path: Path, body: bytes, elements: List[Tuple[str, int, List[Tuple[str, ...]]]]
-                         ) -> Dict[str, np.ndarray]:
-    lines = body.decode("ascii", errors="replace").splitlines()
-    row = 0
-    for name, count, props in elements:
-        if name == "vertex":
-            if any(p[0] == "list" for p in props):
-                raise PlyError(f"{path}: vertex element has list properties")
-            rows = lines[row: row + count]
-            if len(rows) < count:
-                raise PlyError(f"{path}: truncated ASCII PLY")
-            table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64).reshape(count, len(props))
-            return {p[-1]: table[:, i].astype(_PLY_TYPES[p[0]]) for i, p in enumerate(props)}
-        row += count
-    raise PlyError(f"{path}: PLY has no vertex element")
+    vertex = ply["vertex"]
+    if any(isinstance(p, PlyListProperty) for p in vertex.properties):
+        raise PlyError(f"{path}: vertex element has list properties")
+    return {p.name: vertex[p.name].astype(vertex[p.name].dtype.newbyteorder("=")) for p in vertex.properties}
 
 
 # ---------------------------------------------------------------------------------------------
-# CONTRACTS §4
+# Instance export (docs/formats.md §4)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -216,7 +143,7 @@ def _labelled_fields(points: np.ndarray, colors: np.ndarray, instance: np.ndarra
 
 def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarray, instance: np.ndarray,
                     score: np.ndarray, targets: Sequence[Dict], units: str, overwrite: bool = False) -> Path:
-    """Write an instance export (CONTRACTS §4) into `out_dir`, atomically, and return `out_dir`.
+    """Write an instance export (docs/formats.md §4) into `out_dir`, atomically, and return `out_dir`.
 
     points_xyz: [N, 3] dataset frame and units; colors_rgb: [N, 3] uint8 radiance colours (kept
     in instances.ply); instance: [N] int32, 0 = none; score: [N] float32; targets: [{"id", "label"}].

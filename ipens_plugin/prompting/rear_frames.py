@@ -15,6 +15,17 @@ where they stay green along the orbit, cropped to the plant's box and compared a
 soft silhouettes, the score averaged over references around the given one (see
 `rear_scores`). docs/autoprompt.md explains the choices.
 
+Otsu's threshold is scikit-image's `threshold_otsu`. SSIM is scikit-image's definition
+(`structural_similarity(gaussian_weights=True, sigma=1.5, use_sample_covariance=False)`),
+computed by our own kernel (`ssim_map`, `batch_ssim`) for two measured reasons. It blurs a
+whole stack of frames in one OpenCV call: for 120 frames, 6.8 / 2.4 / 0.4 ms of CPU against
+scikit-image's 36 / 33 / 27 ms (one call per frame) on 37 x 48 / 25 x 32 / 12 x 16
+silhouettes, so 0.17 s against 1.7 s for the 9 references x 2 comparisons of one search, and
+230 against 412 ms on region="full"'s 180 x 320 grey frames (best of 7, Intel(R) Xeon(R)
+Processor, 2 cores; scores equal within 1e-5). And scikit-image refuses images smaller than
+its 11-pixel window, as the 16-pixel silhouettes of a wide plant are (6 and 9 px high on two
+of the tests' orbits).
+
 Frame indices are 0-based indices into the `frames` list of transforms.json.
 """
 
@@ -28,6 +39,7 @@ from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
+from skimage.filters import threshold_otsu
 
 from ipens_plugin.formats.prompts import PromptSet
 
@@ -136,23 +148,6 @@ def excess_green(image_bgr: np.ndarray) -> np.ndarray:
     return (2.0 * g - r - b) / total
 
 
-def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
-    """Otsu's threshold of `values` (any shape): maximises the between-class variance."""
-    values = np.asarray(values, dtype=np.float64).ravel()
-    lo, hi = float(values.min()), float(values.max())
-    if hi <= lo:
-        return lo
-    hist, edges = np.histogram(values, bins=bins, range=(lo, hi))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    weight0 = np.cumsum(hist)
-    weight1 = weight0[-1] - weight0
-    sum0 = np.cumsum(hist * centres)
-    mean0 = sum0 / np.maximum(weight0, 1)
-    mean1 = (sum0[-1] - sum0) / np.maximum(weight1, 1)
-    between = weight0 * weight1 * (mean0 - mean1) ** 2
-    return float(edges[int(np.argmax(between[:-1])) + 1])
-
-
 @dataclass(frozen=True)
 class SmallFrame:
     """One frame after preprocessing."""
@@ -188,7 +183,8 @@ def ssim_map(a: np.ndarray, b: np.ndarray, sigma: float = 1.5, data_range: float
     Gaussian window: sigma 1.5, 11 taps (truncated at 3.5 sigma), reflected borders,
     population (co)variances; the same definition as scikit-image's
     `structural_similarity(gaussian_weights=True, use_sample_covariance=False)`. Stacks ride
-    in the channel axis of OpenCV's filter, so one call blurs a whole stack.
+    in the channel axis of OpenCV's filter, so one call blurs a whole stack (the speed-up the
+    module docstring measures), and images smaller than the window are fine.
     """
     a = np.ascontiguousarray(a, dtype=np.float32)
     b = np.ascontiguousarray(b, dtype=np.float32)
@@ -206,14 +202,6 @@ def ssim_map(a: np.ndarray, b: np.ndarray, sigma: float = 1.5, data_range: float
     var_b = blur(b * b) - mu_bb
     cov = blur(a * b) - mu_ab
     return ((2.0 * mu_ab + c1) * (2.0 * cov + c2)) / ((mu_aa + mu_bb + c1) * (var_a + var_b + c2))
-
-
-def ssim(a: np.ndarray, b: np.ndarray, sigma: float = 1.5, data_range: float = 1.0) -> float:
-    """Mean SSIM of two [h, w] images, skipping a border of the window radius as scikit-image does."""
-    smap = ssim_map(a, b, sigma=sigma, data_range=data_range)
-    pad = int(3.5 * sigma + 0.5)
-    inner = smap[pad:-pad, pad:-pad] if min(smap.shape) > 2 * pad else smap
-    return float(inner.mean())
 
 
 def batch_ssim(ref: np.ndarray, stack: np.ndarray, sigma: float = 1.5, data_range: float = 1.0) -> np.ndarray:
@@ -239,7 +227,7 @@ def vegetation_masks(frames: Sequence[SmallFrame]) -> Optional[List[np.ndarray]]
     "plant" covers most of every frame), so the caller falls back to whole frames.
     """
     pooled = np.concatenate([f.exg.ravel() for f in frames])
-    threshold = max(otsu_threshold(pooled), MIN_VEGETATION_EXG)
+    threshold = max(float(threshold_otsu(pooled)), MIN_VEGETATION_EXG)
     masks = [f.exg > threshold for f in frames]
     fraction = float(np.mean([m.mean() for m in masks]))
     if fraction <= 0.0 or fraction > MAX_VEGETATION_FRACTION:

@@ -9,6 +9,16 @@ alpha complex (`volume.alpha_solid`), which is closed by construction.
 
 Stages reported: `area_hull` (alpha shape), `area_repaired` (after hole filling), `area`
 (after Loop subdivision, which smooths the facets).
+
+Hole filling is our own (`sheet_alpha_mesh`): an interior hole gets back its own Delaunay
+triangles of the chart, so the patch lies in the sheet and keeps the mesh manifold. pymeshlab's
+`meshing_close_holes` was measured in its place on benchmarks/bench_traits.py (32 leaves, clean
+and noisy), with maxholesize 30 edges (its default) and with the perimeter, in edges, of a hole
+of 25 % of the area (our limit): the same figures either way, clean leaf area error 1.11 % ->
+1.16 % and width 1.49 % -> 1.50 %, and on the noisy pass one leaf of 32 lost every mesh trait
+("non-manifold mesh (1 edges shared by more than two triangles)": it patched across a pinched
+rim), so that leaf width and area miss their targets. It also selects holes by edge count only,
+not by area.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ipens_plugin.geometry.units import units_per_cm
+from ipens_plugin.geometry.voxels import voxel_average
 
 VOXEL_CM: Dict[str, float] = {"grain": 0.03, "panicle": 0.05, "leaf": 0.08, "stem": 0.10, "other": 0.05}
 """Default voxel edge per organ rule, in centimetres (see the module docstring)."""
@@ -57,15 +58,10 @@ def finite_points(points: np.ndarray) -> Tuple[np.ndarray, int]:
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One point per occupied voxel (the centroid of its points); [M, 3], M <= N."""
+    """One point per occupied voxel (the centroid of its points); [M, 3], M <= N. Voxel size 0 keeps every point."""
     if voxel_size <= 0 or len(points) == 0:
         return points.copy()
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
-    return sums / counts[:, None]
+    return voxel_average(points, voxel_size)[0]
 
 
 def statistical_outlier_removal(points: np.ndarray, k: int = 16, std_ratio: float = 3.0) -> np.ndarray:

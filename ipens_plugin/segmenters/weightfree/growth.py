@@ -43,9 +43,10 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from ipens_plugin.surface.frame_surface import FrameSurface
 from ipens_plugin.formats.prompts import FramePrompt, PromptSet
+from ipens_plugin.geometry.voxels import voxel_average
 from ipens_plugin.segmenters.base import FrameLabels
+from ipens_plugin.surface.frame_surface import FrameSurface
 
 BACKGROUND = 0
 
@@ -117,18 +118,7 @@ def build_surface_cloud(
         opaque = (surface.accumulation >= min_opacity) & np.isfinite(surface.points_dataset).all(axis=-1)
         points.append(surface.points_dataset[opaque])
         colours.append(image[:: surface.stride, :: surface.stride][opaque].astype(np.float32) / 255.0)
-    all_points = np.concatenate(points).astype(np.float64)
-    all_colours = np.concatenate(colours)
-    keys = np.floor(all_points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    n = counts.shape[0]
-    mean_points = np.zeros((n, 3))
-    mean_colours = np.zeros((n, 3))
-    np.add.at(mean_points, inverse, all_points)
-    np.add.at(mean_colours, inverse, all_colours)
-    mean_points /= counts[:, None]
-    mean_colours /= counts[:, None]
+    mean_points, mean_colours = voxel_average(np.concatenate(points), voxel, np.concatenate(colours))
     return SurfaceCloud(points=mean_points, colours=mean_colours, tree=cKDTree(mean_points))
 
 
