@@ -23,7 +23,7 @@ def moving_discs(n_frames: int, width: int, height: int) -> List[np.ndarray]:
 
 
 def write_dataset(root: Path, images: List[np.ndarray]) -> Path:
-    """A nerfstudio dataset (CONTRACTS §1) holding `images` as PNGs."""
+    """A nerfstudio dataset (docs/formats.md §1) holding `images` as PNGs."""
     (root / "images").mkdir(parents=True, exist_ok=True)
     height, width = images[0].shape[:2]
     frames = []
@@ -44,7 +44,7 @@ def _box_around(x: int, y: int, width: int, height: int) -> List[int]:
 
 
 def prompts_doc(width: int, height: int, frame: int) -> dict:
-    """Prompts (CONTRACTS §2) for the two discs of `moving_discs`, both on `frame`."""
+    """Prompts (docs/formats.md §2) for the two discs of `moving_discs`, both on `frame`."""
     return {
         "version": 1,
         "targets": [

@@ -1,4 +1,4 @@
-"""The prompts file (CONTRACTS §2): validation messages name target and field; round trip."""
+"""The prompts file (docs/formats.md §2): validation messages name target and field; round trip."""
 
 import json
 

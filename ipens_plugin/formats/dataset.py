@@ -1,4 +1,4 @@
-"""Reading a nerfstudio dataset (CONTRACTS §1) without nerfstudio: frames, cameras, units.
+"""Reading a nerfstudio dataset (docs/formats.md §1) without nerfstudio: frames, cameras, units.
 
 Everything here is in the dataset frame of transforms.json (camera-to-world, OpenGL
 convention: x right, y up, camera looks down -z) and in pixels of the original images.

@@ -1,4 +1,4 @@
-"""The prompts file (CONTRACTS §2): dataclasses, loading, validation and writing.
+"""The prompts file (docs/formats.md §2): dataclasses, loading, validation and writing.
 
 Validation happens here, against the dataset's frame list and image sizes, so that a
 bad click fails in milliseconds at start-up instead of after minutes of training.
@@ -21,7 +21,7 @@ KNOWN_LABELS = ("grain", "panicle", "leaf", "stem")
 
 
 class PromptError(ValueError):
-    """A prompts file that does not follow CONTRACTS §2; the message names target and field."""
+    """A prompts file that does not follow docs/formats.md §2; the message names target and field."""
 
 
 @dataclass(frozen=True)
@@ -187,7 +187,7 @@ def _parse_frame_prompt(
 def load_prompts(
     path: Path, frame_paths: Sequence[str], image_sizes_wh: Sequence[Tuple[int, int]]
 ) -> PromptSet:
-    """Read and validate a prompts file (CONTRACTS §2)."""
+    """Read and validate a prompts file (docs/formats.md §2)."""
     path = Path(path)
     if not path.is_file():
         raise PromptError(f"prompts: file {path} does not exist")
@@ -199,7 +199,7 @@ def load_prompts(
 
 
 def prompts_to_dict(prompts: PromptSet) -> Dict[str, Any]:
-    """The JSON document of CONTRACTS §2 for `prompts` (frames named by index)."""
+    """The JSON document of docs/formats.md §2 for `prompts` (frames named by index)."""
     targets = []
     for target in prompts.targets:
         entries = []
@@ -216,5 +216,5 @@ def prompts_to_dict(prompts: PromptSet) -> Dict[str, Any]:
 
 
 def save_prompts(path: Path, prompts: PromptSet) -> None:
-    """Write `prompts` atomically as CONTRACTS §2 JSON."""
+    """Write `prompts` atomically as docs/formats.md §2 JSON."""
     atomic_write_text(Path(path), json.dumps(prompts_to_dict(prompts), indent=2) + "\n")

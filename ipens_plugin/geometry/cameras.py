@@ -50,7 +50,7 @@ def project_points(
 
 
 def pixel_in_image(pixel: np.ndarray, size_wh: Tuple[int, int]) -> bool:
-    """Whether (x, y) lies on the image (CONTRACTS §2 rejects a point outside it)."""
+    """Whether (x, y) lies on the image (docs/formats.md §2 rejects a point outside it)."""
     x, y = (float(v) for v in pixel)
     return bool(np.isfinite(x) and np.isfinite(y) and 0 <= x < size_wh[0] and 0 <= y < size_wh[1])
 

@@ -1,7 +1,7 @@
 """The prompts being edited in the viewer: targets and their clicks, turned into a PromptSet on demand.
 
 The viewer panel is thin glue around this: every button edits a `PromptEditor`, and
-"Segment" / "Save prompts" ask it for a validated PromptSet (CONTRACTS §2), so a click the
+"Segment" / "Save prompts" ask it for a validated PromptSet (docs/formats.md §2), so a click the
 file format would reject is refused with the same message as a bad prompts file.
 """
 

@@ -3,7 +3,7 @@
 A segmenter turns the images of a dataset plus a PromptSet into label images: for each
 frame it has an opinion on, an [H, W] uint16 array in original pixels whose value is the
 target id (0 = none of the targets). A frame it leaves out carries no information
-(CONTRACTS §3), which is different from "all background".
+(docs/formats.md §3), which is different from "all background".
 """
 
 from __future__ import annotations

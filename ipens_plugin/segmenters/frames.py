@@ -81,7 +81,7 @@ def frame_size_wh(frames: FrameSource, index: int) -> Tuple[int, int]:
 
 
 def frame_stems(file_paths: Sequence[str]) -> List[str]:
-    """Image file stem of every frame (the mask file name of CONTRACTS §3); stems must be unique."""
+    """Image file stem of every frame (the mask file name of docs/formats.md §3); stems must be unique."""
     stems = [Path(p).stem for p in file_paths]
     first: Dict[str, int] = {}
     for index, stem in enumerate(stems):

@@ -1,10 +1,10 @@
 """On-disk cache of per-frame label images, keyed by everything that changes them.
 
-Layout: `<cache_root>/<key>/<image stem>.png` (uint16, CONTRACTS §3, so a cache folder
+Layout: `<cache_root>/<key>/<image stem>.png` (uint16, docs/formats.md §3, so a cache folder
 is itself a valid `--pipeline.masks-dir`) plus `<key>/meta.json` (the key parts and the
 frame index of every file). The key is a hash of the canonical JSON of its parts:
 the dataset (image paths with sizes and mtimes, or content hashes), the prompts
-(CONTRACTS §2 JSON), the segmenter settings (`Segmenter.cache_key()`) and the residual
+(docs/formats.md §2 JSON), the segmenter settings (`Segmenter.cache_key()`) and the residual
 settings. Any change gives a new key and a recomputation; old entries are left alone.
 
 A cache entry is written into a temporary folder beside it and renamed into place, so

@@ -1,4 +1,4 @@
-"""Precomputed label images as a segmenter (CONTRACTS §3).
+"""Precomputed label images as a segmenter (docs/formats.md §3).
 
 `DIR/<image file stem>.png`: single-channel uint8 or uint16 PNG, same size as the
 image, pixel value = target id, 0 = none of the targets. A frame without a file is left

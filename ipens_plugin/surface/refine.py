@@ -69,7 +69,7 @@ def neighbour_frames(c2w: np.ndarray, frame: int, count: int, max_angle_deg: flo
 
 
 def _project(points: Tensor, c2w: np.ndarray, intrinsics: np.ndarray) -> Tuple[Tensor, Tensor]:
-    """`prompt_geometry.project_points` for a tensor of any leading shape: pixels [..., 2], z-depth [...]."""
+    """`geometry.cameras.project_points` for a tensor of any leading shape: pixels [..., 2], z-depth [...]."""
     pixels, z = project_points(points.reshape(-1, 3).numpy(), c2w, intrinsics)
     shape = points.shape[:-1]
     return torch.from_numpy(pixels).reshape(*shape, 2), torch.from_numpy(z).reshape(shape)

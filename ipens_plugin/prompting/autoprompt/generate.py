@@ -1,4 +1,4 @@
-"""From detections on key frames to a prompts file's PromptSet (CONTRACTS §2).
+"""From detections on key frames to a prompts file's PromptSet (docs/formats.md §2).
 
 Every detection becomes its own target (ids 1, 2, ... in the order the frames come, then by score)
 labelled with its class name. Detections on different frames are not linked: which leaf on
