@@ -267,13 +267,13 @@ def picture(path: Path, scenes) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ipens_plugin.formats.palette import instance_color
+    from ipens_plugin.formats.palette import instance_colour
 
     def overlay(image: np.ndarray, label: np.ndarray, ids: List[int]) -> np.ndarray:
         out = image.astype(np.float32).copy()
         for tid in ids:
             where = label == tid
-            out[where] = 0.35 * out[where] + 0.65 * np.array(instance_color(tid), np.float32)
+            out[where] = 0.35 * out[where] + 0.65 * np.array(instance_colour(tid), np.float32)
         return out.clip(0, 255).astype(np.uint8)
 
     rows = []

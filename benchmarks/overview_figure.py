@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from ipens_plugin.formats.palette import instance_color  # noqa: E402
+from ipens_plugin.formats.palette import instance_colour  # noqa: E402
 from ipens_plugin.formats.instances import read_labelled_cloud  # noqa: E402
 
 
@@ -27,7 +27,7 @@ def overlay(image: np.ndarray, labels: np.ndarray) -> np.ndarray:
     for tid in np.unique(labels):
         if tid == 0:
             continue
-        out[labels == tid] = 0.3 * image[labels == tid] + 0.7 * np.array(instance_color(int(tid)), np.float32)
+        out[labels == tid] = 0.3 * image[labels == tid] + 0.7 * np.array(instance_colour(int(tid)), np.float32)
     return out.clip(0, 255).astype(np.uint8)
 
 
@@ -53,7 +53,7 @@ def main() -> None:
                 continue
             pts = np.asarray(p["points"], float)
             labels = np.asarray(p["point_labels"])
-            colour = np.array(instance_color(target["id"])) / 255
+            colour = np.array(instance_colour(target["id"])) / 255
             axes[0].scatter(pts[labels == 1, 0], pts[labels == 1, 1], s=18, color=colour, marker="o", edgecolors="white")
             axes[0].scatter(pts[labels == 0, 0], pts[labels == 0, 1], s=18, color=colour, marker="x")
     axes[0].set_title("clicks on the first key frame (o positive, x negative)")
@@ -62,7 +62,7 @@ def main() -> None:
     axes[1].imshow(overlay(image, labels))
     axes[1].set_title(f"organ masks, frame {other}")
     inside = cloud.instance > 0
-    colours = np.array([instance_color(int(i)) for i in cloud.instance[inside]]) / 255
+    colours = np.array([instance_colour(int(i)) for i in cloud.instance[inside]]) / 255
     axes[2].scatter(cloud.points[inside, 0], cloud.points[inside, 2], s=0.3, c=colours)
     axes[2].set_aspect("equal")
     axes[2].set_title(f"{len(np.unique(cloud.instance[inside]))} organ point clouds (side view, cm)")

@@ -29,7 +29,7 @@ from torch import Tensor
 from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
-from ipens_plugin.formats.palette import instance_colors
+from ipens_plugin.formats.palette import instance_colours
 from ipens_plugin.lifting.grid import MaskGrid
 from ipens_plugin.lifting.lift import assign_instances, render_masks
 from ipens_plugin.surface.box_depth import in_box_median_depth
@@ -164,7 +164,7 @@ class IPENSModel(NerfactoModel):
         """Each ray in its instance's colour over a dimmed render; rays of no target stay dimmed."""
         instance, _ = assign_instances(masks, self.config.mask_score_threshold)
         palette = torch.as_tensor(
-            instance_colors([0] + self.mask_grid.target_ids), dtype=rgb.dtype, device=rgb.device
+            instance_colours([0] + self.mask_grid.target_ids), dtype=rgb.dtype, device=rgb.device
         ) / 255.0
         coloured = palette[instance]
         assigned = (instance > 0)[:, None].to(rgb.dtype)

@@ -10,7 +10,7 @@ import pytest
 
 from ipens_plugin.formats.instances import (
     PlyError,
-    instance_color,
+    instance_colour,
     read_labelled_cloud,
     read_ply_vertices,
     write_instances,
@@ -23,18 +23,18 @@ TARGETS = [{"id": 1, "label": "leaf"}, {"id": 2, "label": "grain"}, {"id": 7, "l
 def _cloud(n: int = 500, seed: int = 0):
     rng = np.random.default_rng(seed)
     points = rng.normal(size=(n, 3)) * 10.0
-    colors = rng.integers(0, 256, size=(n, 3), dtype=np.uint8)
+    colours = rng.integers(0, 256, size=(n, 3), dtype=np.uint8)
     instance = rng.choice(np.array([0, 1, 2, 7], np.int32), size=n)
     score = rng.random(n).astype(np.float32)
-    return points, colors, instance, score
+    return points, colours, instance, score
 
 
 def test_round_trip_keeps_every_field(tmp_path: Path) -> None:
-    points, colors, instance, score = _cloud()
-    out = write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "cm")
+    points, colours, instance, score = _cloud()
+    out = write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")
     cloud = read_labelled_cloud(out / "instances.ply")
     np.testing.assert_allclose(cloud.points, points.astype(np.float32), rtol=0, atol=0)
-    np.testing.assert_array_equal(cloud.colors, colors)  # radiance colours are kept in instances.ply
+    np.testing.assert_array_equal(cloud.colours, colours)  # radiance colours are kept in instances.ply
     np.testing.assert_array_equal(cloud.instance, instance)
     np.testing.assert_array_equal(cloud.score, score)
     assert cloud.labels_by_id == {1: "leaf", 2: "grain", 7: "main stem"}
@@ -44,8 +44,8 @@ def test_round_trip_keeps_every_field(tmp_path: Path) -> None:
 
 
 def test_header_types_and_json(tmp_path: Path) -> None:
-    points, colors, instance, score = _cloud()
-    out = write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "cm")
+    points, colours, instance, score = _cloud()
+    out = write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")
     raw = (out / "instances.ply").read_bytes()
     header = raw[: raw.index(b"end_header")].decode()
     assert "format binary_little_endian 1.0" in header
@@ -57,23 +57,23 @@ def test_header_types_and_json(tmp_path: Path) -> None:
     assert [t["id"] for t in meta["targets"]] == [1, 2, 7]
     for t in meta["targets"]:
         assert t["n_points"] == int((instance == t["id"]).sum())
-        assert t["color"] == list(instance_color(t["id"]))
+        assert t["color"] == list(instance_colour(t["id"]))
     files = sorted(p.name for p in (out / "instances").iterdir())
     assert files == ["1_leaf.ply", "2_grain.ply", "7_main-stem.ply"]
     per = read_ply_vertices(out / "instances" / "2_grain.ply")
     assert len(per["x"]) == int((instance == 2).sum())
-    assert set(zip(per["red"], per["green"], per["blue"])) == {instance_color(2)}
+    assert set(zip(per["red"], per["green"], per["blue"])) == {instance_colour(2)}
 
 
 def test_instance_colours_are_distinct() -> None:
-    colours = {instance_color(i) for i in range(1, 201)}
+    colours = {instance_colour(i) for i in range(1, 201)}
     assert len(colours) == 200
-    assert instance_color(0) == (128, 128, 128)
+    assert instance_colour(0) == (128, 128, 128)
 
 
 def test_per_instance_folder_reads_back(tmp_path: Path) -> None:
-    points, colors, instance, score = _cloud()
-    out = write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "mm")
+    points, colours, instance, score = _cloud()
+    out = write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "mm")
     cloud = read_labelled_cloud(out / "instances")
     assert cloud.units == "mm"  # from instances.json one level up
     assert cloud.labels_by_id == {1: "leaf", 2: "grain", 7: "main stem"}
@@ -94,11 +94,11 @@ def test_per_instance_folder_reads_back(tmp_path: Path) -> None:
 
 
 def test_existing_output_refused_then_replaced_whole(tmp_path: Path) -> None:
-    points, colors, instance, score = _cloud()
+    points, colours, instance, score = _cloud()
     out = tmp_path / "out"
-    write_instances(out, points, colors, instance, score, TARGETS, "cm")
+    write_instances(out, points, colours, instance, score, TARGETS, "cm")
     with pytest.raises(FileExistsError):
-        write_instances(out, points, colors, instance, score, TARGETS, "cm")
+        write_instances(out, points, colours, instance, score, TARGETS, "cm")
     (out / "stray.txt").write_text("from an older run")
     points2, colors2, instance2, score2 = _cloud(50, seed=1)
     instance2[:] = np.where(instance2 == 7, 0, instance2)
@@ -110,16 +110,16 @@ def test_existing_output_refused_then_replaced_whole(tmp_path: Path) -> None:
 
 
 def test_bad_input_writes_nothing(tmp_path: Path) -> None:
-    points, colors, instance, score = _cloud()
+    points, colours, instance, score = _cloud()
     instance[0] = 99
     with pytest.raises(ValueError, match="99"):
-        write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "cm")
+        write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")
     points[1, 0] = np.nan
     instance[0] = 0
     with pytest.raises(ValueError, match="NaN"):
-        write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "cm")
+        write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")
     with pytest.raises(ValueError, match="duplicate"):
-        write_instances(tmp_path / "out", points[2:], colors[2:], instance[2:], score[2:],
+        write_instances(tmp_path / "out", points[2:], colours[2:], instance[2:], score[2:],
                         TARGETS + [{"id": 1, "label": "x"}], "cm")
     assert list(tmp_path.iterdir()) == []
 
@@ -127,11 +127,11 @@ def test_bad_input_writes_nothing(tmp_path: Path) -> None:
 def test_open3d_and_trimesh_read_what_we_write(tmp_path: Path) -> None:
     open3d = pytest.importorskip("open3d")
     trimesh = pytest.importorskip("trimesh")
-    points, colors, instance, score = _cloud()
-    out = write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "cm")
+    points, colours, instance, score = _cloud()
+    out = write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")
     pcd = open3d.io.read_point_cloud(str(out / "instances.ply"))
     np.testing.assert_allclose(np.asarray(pcd.points), points.astype(np.float32), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(pcd.colors) * 255.0, colors, atol=0.5)
+    np.testing.assert_allclose(np.asarray(pcd.colors) * 255.0, colours, atol=0.5)
     tpc = trimesh.load(str(out / "instances.ply"))
     np.testing.assert_allclose(np.asarray(tpc.vertices), points.astype(np.float32), atol=1e-6)
     attrs = tpc.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
@@ -169,8 +169,8 @@ def test_reads_foreign_writers_and_cloudcompare_fields(tmp_path: Path) -> None:
 
 
 def test_truncated_and_garbage_files_fail_clearly(tmp_path: Path) -> None:
-    points, colors, instance, score = _cloud()
-    out = write_instances(tmp_path / "out", points, colors, instance, score, TARGETS, "cm")
+    points, colours, instance, score = _cloud()
+    out = write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")
     raw = (out / "instances.ply").read_bytes()
     (tmp_path / "cut.ply").write_bytes(raw[:-10])
     with pytest.raises(PlyError, match="truncated"):

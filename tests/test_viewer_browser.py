@@ -122,7 +122,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory):
 
 
 def test_click_segment_and_see_instances(trained, tmp_path: Path) -> None:
-    from ipens_plugin.formats.palette import instance_color
+    from ipens_plugin.formats.palette import instance_colour
     from ipens_plugin.formats.prompts import load_prompts
 
     trainer, scene = trained
@@ -194,7 +194,7 @@ def test_click_segment_and_see_instances(trained, tmp_path: Path) -> None:
     assert float(grid.scores.max()) > 0
     # The screenshot shows the target in its colour where the plain render before (same view, same
     # click markers) did not.
-    colour = instance_color(1)
+    colour = instance_colour(1)
     gained = instance_share(after, colour, canvas) - instance_share(before, colour, canvas)
     assert gained > 0.002, f"only {gained:.4f} of the view turned to the instance colour"
     saved = load_prompts(Path(panel._prompts_path.value), frames.file_paths, frames.sizes_wh)

@@ -24,7 +24,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement, PlyElementParseError, PlyHeaderParseError, PlyListProperty
 
 from ipens_plugin.formats.atomic import atomic_directory, atomic_write_bytes
-from ipens_plugin.formats.palette import instance_color
+from ipens_plugin.formats.palette import instance_colour
 from ipens_plugin.geometry.units import DEFAULT_UNITS
 
 UNKNOWN_LABEL = "unknown"
@@ -53,7 +53,7 @@ class LabelledCloud(NamedTuple):
 
     points: np.ndarray
     """[N, 3] float64 positions."""
-    colors: np.ndarray
+    colours: np.ndarray
     """[N, 3] uint8 colours."""
     instance: np.ndarray
     """[N] int32 instance id, 0 = none."""
@@ -133,15 +133,15 @@ def read_ply_vertices(path: Path) -> Dict[str, np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 
-def _labelled_fields(points: np.ndarray, colors: np.ndarray, instance: np.ndarray, score: np.ndarray
+def _labelled_fields(points: np.ndarray, colours: np.ndarray, instance: np.ndarray, score: np.ndarray
                      ) -> List[Tuple[str, np.ndarray]]:
     return [("x", points[:, 0].astype(np.float32)), ("y", points[:, 1].astype(np.float32)),
-            ("z", points[:, 2].astype(np.float32)), ("red", colors[:, 0].astype(np.uint8)),
-            ("green", colors[:, 1].astype(np.uint8)), ("blue", colors[:, 2].astype(np.uint8)),
+            ("z", points[:, 2].astype(np.float32)), ("red", colours[:, 0].astype(np.uint8)),
+            ("green", colours[:, 1].astype(np.uint8)), ("blue", colours[:, 2].astype(np.uint8)),
             ("instance", instance.astype(np.int32)), ("score", score.astype(np.float32))]
 
 
-def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarray, instance: np.ndarray,
+def write_instances(out_dir: Path, points_xyz: np.ndarray, colours_rgb: np.ndarray, instance: np.ndarray,
                     score: np.ndarray, targets: Sequence[Dict], units: str, overwrite: bool = False) -> Path:
     """Write an instance export (docs/formats.md §4) into `out_dir`, atomically, and return `out_dir`.
 
@@ -152,19 +152,19 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarra
     """
     out_dir = Path(out_dir)
     points = np.asarray(points_xyz, dtype=np.float64)
-    colors = np.asarray(colors_rgb)
+    colours = np.asarray(colours_rgb)
     inst = np.asarray(instance)
     sc = np.asarray(score, dtype=np.float32)
     n = len(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points_xyz has shape {points.shape}, expected (N, 3)")
-    if colors.shape != (n, 3):
-        raise ValueError(f"colors_rgb has shape {colors.shape}, expected ({n}, 3)")
+    if colours.shape != (n, 3):
+        raise ValueError(f"colours_rgb has shape {colours.shape}, expected ({n}, 3)")
     if inst.shape != (n,) or sc.shape != (n,):
         raise ValueError(f"instance {inst.shape} and score {sc.shape} must both have shape ({n},)")
     if not np.all(np.isfinite(points)):
         raise ValueError("points_xyz contains NaN or infinite values")
-    if colors.dtype != np.uint8 and (colors.min(initial=0) < 0 or colors.max(initial=0) > 255):
+    if colours.dtype != np.uint8 and (colours.min(initial=0) < 0 or colours.max(initial=0) > 255):
         raise ValueError("colors_rgb must be uint8 (0..255)")
     inst = inst.astype(np.int32)
     ids: List[int] = []
@@ -186,17 +186,17 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colors_rgb: np.ndarra
         raise FileExistsError(f"{out_dir} exists and is not empty; pass overwrite=True to replace it")
 
     with atomic_directory(out_dir) as tmp:
-        write_ply_vertices(tmp / "instances.ply", _labelled_fields(points, colors, inst, sc))
+        write_ply_vertices(tmp / "instances.ply", _labelled_fields(points, colours, inst, sc))
         (tmp / "instances").mkdir()
         entries = []
         for tid, label in zip(ids, labels):
             sel = inst == tid
             k = int(sel.sum())
-            color = instance_color(tid)
+            colour = instance_colour(tid)
             write_ply_vertices(tmp / "instances" / f"{tid}_{safe_label(label)}.ply",
-                               _labelled_fields(points[sel], np.tile(np.array(color, np.uint8), (k, 1)),
+                               _labelled_fields(points[sel], np.tile(np.array(colour, np.uint8), (k, 1)),
                                                 inst[sel], sc[sel]))
-            entries.append({"id": tid, "label": label, "n_points": k, "color": list(color)})
+            entries.append({"id": tid, "label": label, "n_points": k, "color": list(colour)})
         (tmp / "instances.json").write_text(json.dumps({"units": str(units), "targets": entries}, indent=2) + "\n")
     return out_dir
 
@@ -211,18 +211,18 @@ def _find_field(fields: Dict[str, np.ndarray], candidates: Sequence[str]) -> Opt
 
 def _fields_to_arrays(path: Path, fields: Dict[str, np.ndarray]
                       ) -> Tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray], Optional[np.ndarray]]:
-    """(points, colors or None, instance or None, score or None) from a vertex field dict."""
+    """(points, colours or None, instance or None, score or None) from a vertex field dict."""
     for axis in "xyz":
         if axis not in fields:
             raise PlyError(f"{path}: vertex element has no {axis!r} property")
     points = np.stack([fields["x"], fields["y"], fields["z"]], axis=1).astype(np.float64)
-    colors = None
+    colours = None
     for names in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
         if all(n in fields for n in names):
             rgb = np.stack([fields[n] for n in names], axis=1)
             if np.issubdtype(rgb.dtype, np.floating) and rgb.size and rgb.max() <= 1.0:
                 rgb = rgb * 255.0
-            colors = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+            colours = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
             break
     inst_name = _find_field(fields, INSTANCE_FIELD_NAMES)
     instance = None
@@ -235,7 +235,7 @@ def _fields_to_arrays(path: Path, fields: Dict[str, np.ndarray]
             raise PlyError(f"{path}: instance field {inst_name!r} has negative ids")
     score_name = _find_field(fields, SCORE_FIELD_NAMES)
     score = fields[score_name].astype(np.float32) if score_name is not None else None
-    return points, colors, instance, score
+    return points, colours, instance, score
 
 
 def _read_json_meta(path: Path) -> Tuple[Dict[int, str], Optional[str]]:
@@ -265,7 +265,7 @@ def read_labelled_cloud(path: Path) -> LabelledCloud:
             return read_labelled_cloud(path / "instances.ply")
         return _read_instance_folder(path)
     fields = read_ply_vertices(path)
-    points, colors, instance, score = _fields_to_arrays(path, fields)
+    points, colours, instance, score = _fields_to_arrays(path, fields)
     if instance is None:
         raise PlyError(f"{path}: no instance field (looked for {', '.join(INSTANCE_FIELD_NAMES)}, any case)")
     n = len(points)
@@ -280,7 +280,7 @@ def read_labelled_cloud(path: Path) -> LabelledCloud:
         if i > 0 and int(i) not in labels:
             own_file = name_match is not None and int(name_match.group(1)) == int(i)
             labels[int(i)] = name_match.group(2) if own_file else UNKNOWN_LABEL
-    return LabelledCloud(points, colors if colors is not None else np.full((n, 3), 160, np.uint8), instance,
+    return LabelledCloud(points, colours if colours is not None else np.full((n, 3), 160, np.uint8), instance,
                          score if score is not None else np.ones(n, np.float32), labels, units or DEFAULT_UNITS)
 
 
@@ -305,10 +305,10 @@ def _read_instance_folder(folder: Path) -> LabelledCloud:
         if tid in labels:
             raise PlyError(f"{f}: instance id {tid} appears in more than one file")
         labels[tid] = json_labels.get(tid, m.group(2))
-        points, colors, _, score = _fields_to_arrays(f, read_ply_vertices(f))
+        points, colours, _, score = _fields_to_arrays(f, read_ply_vertices(f))
         k = len(points)
         parts_p.append(points)
-        parts_c.append(colors if colors is not None else np.tile(np.array(instance_color(tid), np.uint8), (k, 1)))
+        parts_c.append(colours if colours is not None else np.tile(np.array(instance_colour(tid), np.uint8), (k, 1)))
         parts_i.append(np.full(k, tid, np.int32))
         parts_s.append(score if score is not None else np.ones(k, np.float32))
     return LabelledCloud(np.concatenate(parts_p), np.concatenate(parts_c), np.concatenate(parts_i),

@@ -9,7 +9,7 @@ NO_TARGET_RGB = (128, 128, 128)
 _GOLDEN = 0.618033988749895
 
 
-def instance_color(target_id: int) -> Tuple[int, int, int]:
+def instance_colour(target_id: int) -> Tuple[int, int, int]:
     """RGB (0-255) of `target_id`; hues step by the golden ratio so neighbours in id differ strongly."""
     if target_id <= 0:
         return NO_TARGET_RGB
@@ -19,6 +19,6 @@ def instance_color(target_id: int) -> Tuple[int, int, int]:
     return int(round(r * 255)), int(round(g * 255)), int(round(b * 255))
 
 
-def instance_colors(target_ids: Sequence[int]) -> List[Tuple[int, int, int]]:
+def instance_colours(target_ids: Sequence[int]) -> List[Tuple[int, int, int]]:
     """`instance_color` of each id."""
-    return [instance_color(int(t)) for t in target_ids]
+    return [instance_colour(int(t)) for t in target_ids]

@@ -104,7 +104,7 @@ def sheet_alpha_mesh(vertices: np.ndarray, chart_uv: np.ndarray, alpha: float,
     rejected = np.flatnonzero(~keep)
     fill = np.zeros(len(faces), dtype=bool)
     if len(rejected):
-        neighbors = tri.neighbors
+        neighbours = tri.neighbors
         label = -np.ones(len(faces), dtype=np.int64)
         for seed in rejected:
             if label[seed] >= 0:
@@ -114,7 +114,7 @@ def sheet_alpha_mesh(vertices: np.ndarray, chart_uv: np.ndarray, alpha: float,
             while stack:
                 f = stack.pop()
                 members.append(f)
-                for g in neighbors[f]:
+                for g in neighbours[f]:
                     if g < 0:
                         touches_hull = True
                     elif not keep[g] and label[g] < 0:

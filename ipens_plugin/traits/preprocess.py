@@ -38,7 +38,7 @@ class PreprocessConfig:
 
     voxel_size: float
     """Voxel edge for down-sampling; 0 keeps every point."""
-    sor_neighbors: int = 16
+    sor_neighbours: int = 16
     sor_std_ratio: float = 3.0
     detach_spacings: float = 2.5
 
@@ -82,7 +82,7 @@ def preprocess(points: np.ndarray, config: PreprocessConfig) -> np.ndarray:
     neighbourhoods too, but it hangs on to the blade, while a floater does not.
     """
     down = voxel_downsample(points, config.voxel_size)
-    keep = statistical_outlier_removal(down, config.sor_neighbors, config.sor_std_ratio)
+    keep = statistical_outlier_removal(down, config.sor_neighbours, config.sor_std_ratio)
     if keep.all() or not keep.any():
         return down[keep] if keep.any() else down
     step = mean_spacing(down[keep])

@@ -55,7 +55,7 @@ RIM_INSET_VOXELS = 1.0 / 3.0
 """Mean inset of a down-sampled sheet's outermost points from its true rim, in voxel edges (a rim voxel's
 centroid lies inside the edge; measured on flat and curved strips, 0.33 +- 0.02). `area` adds
 perimeter x inset to the subdivided mesh area (`area_mesh`) and `width_mesh` adds twice the inset."""
-SOLID_MLS_NEIGHBORS = 40
+SOLID_MLS_NEIGHBOURS = 40
 """Panicle points are moved onto the quadric fitted to their 40 nearest neighbours (a ~3 mm patch at the 0.5 mm
 voxel) before the alpha solid: the scatter across the surface would otherwise inflate the solid."""
 ELLIPSOID_MAX_MISFIT = 0.1
@@ -101,8 +101,8 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
         keep["note"] = solid.note
     out = {"volume": solid.volume, "volume_alpha": solid.volume, "volume_hull": convex_hull_volume(points),
            "alpha": solid.alpha, "volume_voxels": volume_voxels(len(points), voxel)}
-    if rule == "panicle" and len(points) > SOLID_MLS_NEIGHBORS:
-        smooth = project_to_local_quadrics(points, SOLID_MLS_NEIGHBORS)
+    if rule == "panicle" and len(points) > SOLID_MLS_NEIGHBOURS:
+        smooth = project_to_local_quadrics(points, SOLID_MLS_NEIGHBOURS)
         out["volume"] = alpha_solid(smooth, mean_spacing(smooth)).volume
     elif rule == "grain":
         try:

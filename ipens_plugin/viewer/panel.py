@@ -32,7 +32,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from nerfstudio.viewer.viewer_elements import ViewerClick, ViewerControl, ViewerElement
 
 from ipens_plugin.geometry.frames import training_to_dataset_points
-from ipens_plugin.formats.palette import instance_color
+from ipens_plugin.formats.palette import instance_colour
 from ipens_plugin.prompting.editor import PromptEditor
 from ipens_plugin.geometry.cameras import nearest_camera, pixel_in_image, point_on_ray, project_points, vertical_fov
 from ipens_plugin.viewer.viser_poses import VISER_SCALE, c2w_from_viser_pose, viser_pose_from_c2w
@@ -513,7 +513,7 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
             grow = 1.5 if click.target_id == self.editor.active_id else 1.0
             if click.positive:
                 handle = self._server.scene.add_icosphere(
-                    name, radius=size * grow, color=instance_color(click.target_id), position=position, subdivisions=2
+                    name, radius=size * grow, color=instance_colour(click.target_id), position=position, subdivisions=2
                 )
             else:
                 handle = self._server.scene.add_box(
