@@ -17,10 +17,17 @@ from ipens_plugin.surface.views import FieldViews
 SegmenterName = Literal["weightfree", "sam2", "masks"]
 
 
+def masks_folder(masks_dir: Optional[Path]) -> Path:
+    """The label-PNG folder the `masks` segmenter reads, or the error that says which flag gives it."""
+    if masks_dir is None:
+        raise ValueError("--pipeline.segmenter masks needs --pipeline.masks-dir DIR (docs/formats.md §3)")
+    return masks_dir
+
+
 def check_segmenter_inputs(name: SegmenterName, masks_dir: Optional[Path], sam2: SAM2Options) -> None:
     """Fail in a second, before any image is loaded, on a choice that cannot run (no masks folder, no checkpoint)."""
-    if name == "masks" and masks_dir is None:
-        raise ValueError("--pipeline.segmenter masks needs --pipeline.masks-dir DIR (docs/formats.md §3)")
+    if name == "masks":
+        masks_folder(masks_dir)
     if name == "sam2":
         find_checkpoint(sam2.config, sam2.checkpoint)
 
@@ -33,13 +40,14 @@ def make_segmenter(
     views: Callable[[], FieldViews],
     device: str,
 ) -> Segmenter:
-    """The segmenter called `name`; `views` gives the field's renderer when the weight-free one needs it."""
-    check_segmenter_inputs(name, masks_dir, sam2)
+    """The segmenter called `name`; `views` gives the field's renderer when the weight-free one needs it.
+
+    SAM2Segmenter looks its checkpoint up itself, so a missing one still fails here, once.
+    """
     if name == "masks":
         from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
 
-        assert masks_dir is not None
-        return PrecomputedMasksSegmenter(masks_dir, unknown_ids="drop")
+        return PrecomputedMasksSegmenter(masks_folder(masks_dir), unknown_ids="drop")
     if name == "sam2":
         return SAM2Segmenter(
             config=sam2.config, checkpoint=sam2.checkpoint, working_resolution=sam2.working_resolution, device=device
