@@ -21,11 +21,12 @@ from ipens_plugin.synth import generate_scene
 CACHE = Path(__file__).parent / ".cache"
 
 
-def scene(species: str, seed: int = 0, frames: int = 48, width: int = 320, height: int = 240) -> Path:
+def scene(species: str, seed: int = 0, frames: int = 48, width: int = 320, height: int = 240,
+          framing: str = "centred") -> Path:
     """A generated scene under benchmarks/.cache, made once."""
-    path = CACHE / f"{species}-s{seed}-f{frames}-{width}x{height}"
+    path = CACHE / (f"{species}-s{seed}-f{frames}-{width}x{height}" + ("" if framing == "centred" else f"-{framing}"))
     if not (path / "transforms.json").is_file():
-        generate_scene(path, species, seed=seed, frames=frames, width=width, height=height)
+        generate_scene(path, species, seed=seed, frames=frames, width=width, height=height, framing=framing)
     return path
 
 

@@ -208,3 +208,21 @@ def test_texture_lookup_is_bilinear_for_many_points() -> None:
         (image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx) * fy
     assert got.shape == (70_001, 3)
     assert np.abs(got - want).max() < 1.0 / 16
+
+
+def test_high_framing_puts_the_panicle_at_the_top_edge() -> None:
+    """--framing high: the grains stand in the top tenth of every frame and the plant's top leaves a few
+    views, by at most 3 % of the height; centred framing keeps the whole plant inside every frame."""
+    from ipens_plugin.synth.scene import project
+
+    w, h = 150, 200
+    for framing in ("high", "centred"):
+        plant, _, camera, poses = build_scene("rice", 0, 24, w, h, framing)
+        grains = np.concatenate([o.geometry()[0] for o in plant.organs if o.label == "grain"])
+        grain_top = np.array([project(grains, pose, camera)[0][:, 1].min() for pose in poses])
+        plant_top = np.array([project(plant.plant_vertices(), pose, camera)[0][:, 1].min() for pose in poses])
+        if framing == "high":
+            assert grain_top.max() < 0.1 * h
+            assert (plant_top < 0).any() and plant_top.min() >= -0.03 * h
+        else:
+            assert grain_top.min() > 0.2 * h and (plant_top > 0).all()

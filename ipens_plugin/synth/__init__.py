@@ -1,6 +1,6 @@
 """Procedural rice and wheat capture scenes with ground truth (docs/formats.md §6).
 
-- `generate_scene(out_dir, species, seed, frames, width, height, overwrite=False) -> Path`
+- `generate_scene(out_dir, species, seed, frames, width, height, overwrite=False, framing="centred") -> Path`
   writes a dataset with ground truth (see `ipens_plugin.synth.generate` for the files).
 - `ipens_plugin.synth.organs`: single leaves, grains, spikes, stems with true traits, and
   area-uniform labelled surface sampling (for trait benchmarks without rendering).

@@ -29,6 +29,9 @@ class SynthArgs:
     """Image width in pixels."""
     height: int = 240
     """Image height in pixels."""
+    framing: Literal["centred", "high"] = "centred"
+    """centred: the plant fills the middle of every frame; high: the cameras look at the plant's base and the
+    panicle stands at (and in some views just beyond) the top edge, as in a booth set up for the pot."""
     overwrite: bool = False
     """Replace a non-empty OUT."""
 
@@ -36,7 +39,7 @@ class SynthArgs:
 def run(args: SynthArgs) -> int:
     start = time.perf_counter()
     generate_scene(args.out, args.species, args.seed, args.frames, args.width, args.height,
-                   overwrite=args.overwrite, progress=True)
+                   overwrite=args.overwrite, progress=True, framing=args.framing)
     print(f"ipens-synth: wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
 

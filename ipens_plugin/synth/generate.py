@@ -14,7 +14,7 @@ Output (all world coordinates in cm, dataset frame = world frame, z up):
 
 The whole folder is built beside OUT and renamed into place, so OUT is either the old
 content or a complete scene. Everything is a function of (species, seed, frames, width,
-height): the same arguments give byte-identical files.
+height, framing): the same arguments give byte-identical files.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Literal, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -50,6 +50,16 @@ TRAIT_DEFINITIONS = {
 }
 
 
+Framing = Literal["centred", "high"]
+FRAMINGS: Dict[str, Callable[[int], Dict[str, float]]] = {
+    "centred": lambda height_px: {},
+    "high": lambda height_px: {"aim_height_fraction": 0.1, "top_margin_px": -0.03 * height_px},
+}
+"""Orbit settings per framing (synth/scene.py: orbit_cameras), given the image height. "high" is a booth
+camera set up for the pot: it looks at the plant's base, so the panicle stands at the top edge of the
+frames and leaves them by up to 3 % of the height in the views where it stands highest."""
+
+
 class SynthError(ValueError):
     """Bad arguments for a synthetic scene (the command turns it into exit code 2)."""
 
@@ -67,6 +77,7 @@ def generate_scene(
     height: int = 240,
     overwrite: bool = False,
     progress: bool = False,
+    framing: Framing = "centred",
 ) -> Path:
     """Render a synthetic plant capture with ground truth into `out_dir`; returns `out_dir`.
 
@@ -82,22 +93,24 @@ def generate_scene(
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise SynthError(f"{out_dir} is not empty; pass --overwrite to replace it")
     with atomic_directory(out_dir) as tmp:
-        _write_scene(tmp, species, seed, frames, width, height, progress)
+        _write_scene(tmp, species, seed, frames, width, height, progress, framing)
     return out_dir
 
 
-def build_scene(species: str, seed: int, frames: int, width: int, height: int) -> Tuple[Plant, Renderer, Camera, np.ndarray]:
+def build_scene(species: str, seed: int, frames: int, width: int, height: int,
+                framing: Framing = "centred") -> Tuple[Plant, Renderer, Camera, np.ndarray]:
     """The scene of (species, seed) without writing anything: plant, renderer, camera, poses [F, 4, 4]."""
     plant_rng, texture_rng, orbit_rng, _, _ = _rngs(seed, 5)
     plant = build_plant(species, plant_rng)
     renderer = Renderer(plant, texture_rng)
     camera = make_camera(width, height)
-    poses = orbit_cameras(plant, camera, frames, orbit_rng)
+    poses = orbit_cameras(plant, camera, frames, orbit_rng, **FRAMINGS[framing](height))
     return plant, renderer, camera, poses
 
 
-def _write_scene(root: Path, species: str, seed: int, frames: int, width: int, height: int, progress: bool) -> None:
-    plant, renderer, camera, poses = build_scene(species, seed, frames, width, height)
+def _write_scene(root: Path, species: str, seed: int, frames: int, width: int, height: int, progress: bool,
+                 framing: Framing) -> None:
+    plant, renderer, camera, poses = build_scene(species, seed, frames, width, height, framing)
     _, _, _, surface_rng, prompt_rng = _rngs(seed, 5)
     (root / "images").mkdir()
     (root / "gt" / "masks").mkdir(parents=True)

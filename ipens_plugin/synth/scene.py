@@ -133,11 +133,18 @@ def project(points: np.ndarray, c2w: np.ndarray, cam: Camera) -> Tuple[np.ndarra
 
 
 def orbit_cameras(plant: Plant, cam: Camera, frames: int, rng: np.random.Generator,
-                  elevation_deg: float = 12.0) -> np.ndarray:
-    """[frames, 4, 4] camera-to-world on a 360 degree orbit around the plant, far enough to keep it in view."""
+                  elevation_deg: float = 12.0, aim_height_fraction: float = 0.5,
+                  top_margin_px: float = 4.0) -> np.ndarray:
+    """[frames, 4, 4] camera-to-world on a 360 degree orbit around the plant, far enough to keep it in view.
+
+    The cameras look at the plant's axis at `aim_height_fraction` of its height: 0.5 centres it;
+    a low aim puts the top of the plant (the panicle) near the top edge of every frame, as a
+    booth camera set up for the pot does. A negative `top_margin_px` lets the top of the plant
+    leave the frame by up to that much in the views where it stands highest.
+    """
     verts = plant.plant_vertices()
     lo, hi = verts.min(0), verts.max(0)
-    target = np.array([0.0, 0.0, 0.5 * (lo[2] + hi[2])])
+    target = np.array([0.0, 0.0, lo[2] + aim_height_fraction * (hi[2] - lo[2])])
     start = rng.uniform(0.0, 2 * np.pi)
     angles = start + 2 * np.pi * np.arange(frames) / frames
     # a robot arm's orbit is not perfectly level: a gentle +-3 degree wave in elevation also
@@ -155,7 +162,7 @@ def orbit_cameras(plant: Plant, cam: Camera, frames: int, rng: np.random.Generat
         for c2w in poses[:: max(1, frames // 24)]:
             uv, depth = project(subset, c2w, cam)
             if (depth <= 1.0).any() or (uv[:, 0] < margin).any() or (uv[:, 0] > cam.width - margin).any() \
-                    or (uv[:, 1] < margin).any() or (uv[:, 1] > cam.height - margin).any():
+                    or (uv[:, 1] < top_margin_px).any() or (uv[:, 1] > cam.height - margin).any():
                 fits = False
                 break
         if fits or radius >= 0.95 * BOOTH_HALF_WIDTH_CM:
