@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ipens_plugin.surface.box_depth import in_box_median_depth
+from ipens_plugin.surface.box_depth import in_box_median_depth, in_box_median_points
 
 BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -32,3 +32,14 @@ def test_median_among_in_box_samples_and_empty_rays() -> None:
     depth, opacity = in_box_median_depth(weights, positions, t, BOX)
     assert depth.tolist() == [4.0, 6.0]  # half of 0.5 in-box weight is reached at x = 1; no in-box weight: last sample
     assert torch.allclose(opacity, torch.tensor([0.5, 0.0]))
+
+
+def test_median_points_are_the_in_box_median_depths_samples() -> None:
+    weights, positions, t = _rays([[0.0, 0.0, 0.0, 0.3, 0.0, 0.0, 0.7], [0.0, 0.0, 0.2, 0.2, 0.4, 0.0, 0.2],
+                                   [0.5, 0.0, 0.0, 0.0, 0.0, 0.5, 0.0]])
+    points, opacity = in_box_median_points(weights, positions, BOX)
+    depth, same_opacity = in_box_median_depth(weights, positions, t, BOX)
+    assert torch.equal(opacity, same_opacity)
+    lit = opacity > 0
+    assert torch.allclose(points[lit, 0], depth[lit] - 3.0)  # the rays start at x = -3 and run along +x
+    assert points[1].tolist() == [0.0, 0.0, 0.0] and opacity[2] == 0.0

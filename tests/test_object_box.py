@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from ipens_plugin.geometry.boxes import common_view_box
+from ipens_plugin.geometry.boxes import box_holding_targets, common_view_box
 from ipens_plugin.synth.scene import Camera, look_at, project
 
 SEARCH = torch.tensor([[-10.0, -10.0, -10.0], [10.0, 10.0, 10.0]])
@@ -62,3 +62,37 @@ def _fraction_seeing(points: np.ndarray, c2w: torch.Tensor, focal_px: float, wid
         uv, depth = project(points, np.vstack([pose, [0, 0, 0, 1]]), camera)
         seen += (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
     return float(seen.min() / len(c2w))
+
+
+BOX = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+LIMIT = np.array([[-5.0, -5.0, -5.0], [5.0, 5.0, 5.0]])
+
+
+def _blob(centre, n=400, spread=0.1, seed=0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(centre, spread, size=(n, 3))
+
+
+def test_box_grows_to_hold_a_target_whose_masks_lie_above_it():
+    """A panicle above the top of the cameras' box: the box grows to hold it, and says it was outside."""
+    leaf, panicle = _blob([0.0, 0.0, 0.0]), _blob([0.2, 0.0, 1.6], seed=1)
+    box, outside = box_holding_targets(BOX, [leaf, panicle], LIMIT, margin=0.05)
+    assert outside[0] == 0.0 and outside[1] == 1.0
+    assert np.array_equal(box[0], BOX[0])  # nothing pulls the bottom or the sides beyond the panicle
+    assert 1.6 < box[1, 2] < 2.0
+    inside = ((panicle >= box[0]) & (panicle <= box[1])).all(axis=1).mean()
+    assert inside >= 0.9
+
+
+def test_a_few_mask_edge_rays_on_the_floor_do_not_move_the_box():
+    """5 % of a stem's masked rays end on the floor far below: under min_outside, so the box stays."""
+    stem = np.concatenate([_blob([0.0, 0.0, 0.0], n=380), _blob([0.0, 0.0, -4.0], n=20, seed=2)])
+    box, outside = box_holding_targets(BOX, [stem], LIMIT)
+    assert np.array_equal(box, BOX) and abs(outside[0] - 0.05) < 1e-9
+
+
+def test_growth_stops_at_the_limit_and_a_fixed_box_only_reports():
+    far = _blob([0.0, 0.0, 7.0], spread=0.5)
+    box, _ = box_holding_targets(BOX, [far], LIMIT)
+    assert box[1, 2] == LIMIT[1, 2]
+    fixed, outside = box_holding_targets(BOX, [far, np.zeros((0, 3))], BOX)
+    assert np.array_equal(fixed, BOX) and outside == [1.0, 0.0]

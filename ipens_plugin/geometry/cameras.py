@@ -49,6 +49,19 @@ def project_points(
     return np.stack([x, y], axis=-1), depth
 
 
+def share_of_cameras_seeing(
+    points: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray, sizes_wh: np.ndarray
+) -> np.ndarray:
+    """[N] share of the cameras (OpenGL c2w [F, 3|4, 4], fx fy cx cy [F, 4], sizes [F, 2] in pixels) in whose
+    image each of `points` [N, 3] (same frame) falls, in front of the camera."""
+    seen = np.zeros(len(np.asarray(points).reshape(-1, 3)), dtype=np.int64)
+    for pose, camera, (width, height) in zip(c2w, intrinsics, np.asarray(sizes_wh).tolist()):
+        pixels, depth = project_points(points, pose, camera)
+        x, y = pixels[:, 0], pixels[:, 1]
+        seen += (depth > 0) & (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    return seen / max(len(c2w), 1)
+
+
 def pixel_in_image(pixel: np.ndarray, size_wh: Tuple[int, int]) -> bool:
     """Whether (x, y) lies on the image (docs/formats.md §2 rejects a point outside it)."""
     x, y = (float(v) for v in pixel)

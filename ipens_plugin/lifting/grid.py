@@ -9,7 +9,7 @@ of 64 targets at 128^3 is 268 MB rather than 537 MB, and a score needs no more d
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Tuple
+from typing import Any, Dict, List, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -71,6 +71,10 @@ class MaskGrid(nn.Module):
         self.register_buffer("scores", torch.zeros(0, resolution, resolution, resolution, dtype=torch.float16))
         self.target_ids: List[int] = []
         self.labels: List[str] = []
+        self.surface_pixels: List[int] = []
+        """Per target, how many of its masked pixels (every other pixel) showed an opaque surface when it was
+        lifted: what its masks imply, against which the export judges a target's points (empty for grids
+        lifted before this was kept)."""
 
     @property
     def num_targets(self) -> int:
@@ -80,27 +84,33 @@ class MaskGrid(nn.Module):
     def is_empty(self) -> bool:
         return self.num_targets == 0
 
-    def set_scores(self, scores: Tensor, aabb: Tensor, target_ids: List[int], labels: List[str]) -> None:
+    def set_scores(self, scores: Tensor, aabb: Tensor, target_ids: List[int], labels: List[str],
+                   surface_pixels: Sequence[int] = ()) -> None:
         """Install lifted scores [N, R, R, R] over `aabb` (training frame) for targets `target_ids`."""
         if scores.shape[0] != len(target_ids) or len(target_ids) != len(labels):
             raise ValueError("mask grid: scores, target ids and labels must have the same length")
+        if surface_pixels and len(surface_pixels) != len(target_ids):
+            raise ValueError("mask grid: one surface pixel count per target")
         self.resolution = int(scores.shape[-1])
         self.scores = scores.detach().to(device=self.aabb.device, dtype=torch.float16)
         self.aabb = aabb.detach().to(self.aabb.device).float()
         self.target_ids = [int(t) for t in target_ids]
         self.labels = [str(label) for label in labels]
+        self.surface_pixels = [int(n) for n in surface_pixels]
 
     def query(self, positions: Tensor) -> Tensor:
         """Scores of every target at training-frame points [..., 3] -> [..., N]."""
         return query_grid(self.scores, self.aabb, positions)
 
     def get_extra_state(self) -> Dict[str, Any]:
-        return {"target_ids": list(self.target_ids), "labels": list(self.labels), "resolution": self.resolution}
+        return {"target_ids": list(self.target_ids), "labels": list(self.labels), "resolution": self.resolution,
+                "surface_pixels": list(self.surface_pixels)}
 
     def set_extra_state(self, state: Dict[str, Any]) -> None:
         self.target_ids = [int(t) for t in state["target_ids"]]
         self.labels = [str(label) for label in state["labels"]]
         self.resolution = int(state["resolution"])
+        self.surface_pixels = [int(n) for n in state.get("surface_pixels", [])]
 
     def _load_from_state_dict(self, state_dict: Dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
         stored = state_dict.get(prefix + "scores")

@@ -33,3 +33,19 @@ def in_box_median_depth(weights: Tensor, positions: Tensor, t_mid: Tensor, aabb:
     empty = opacity <= 0
     depth = torch.where(empty, t_mid[:, -1], depth)
     return depth, opacity
+
+
+def in_box_median_points(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
+    """(points [R, 3], opacity [R]): each ray's median sample among those inside `aabb` [2, 3], and their weight.
+
+    The position form of `in_box_median_depth`, for samples that come without ray distances
+    (the model's `sample_weights`). A ray with no weight inside the box gets opacity 0.
+    """
+    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
+    box_weights = weights * inside
+    opacity = box_weights.sum(dim=-1)
+    cumulative = torch.cumsum(box_weights, dim=-1)
+    half = (0.5 * opacity)[:, None]
+    index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left").clamp(max=weights.shape[-1] - 1)
+    points = torch.gather(positions, 1, index[..., None].expand(-1, 1, 3))[:, 0]
+    return points, opacity
