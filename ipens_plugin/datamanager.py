@@ -7,6 +7,9 @@ per camera for lifting (`camera_labels`).
 
 It also finds the plant's box from the training cameras alone (`geometry/boxes.py`) and hands
 it to the model in the train dataset's metadata, before the model is built.
+
+The inputs were checked before this runs (`trainer.py`: `ipens_plugin.checks`, every image
+decoded in full); an image that still fails while caching (a disk fault) is named by path.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import torch
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+from nerfstudio.data.datasets.base_dataset import InputDataset
+from numpy.typing import NDArray
 from torch import Tensor
 
 from ipens_plugin.error_sampling import ErrorGuidedPixelSampler, ErrorGuidedPixelSamplerConfig
@@ -52,7 +57,22 @@ def channel_map(labels: np.ndarray, target_ids: Sequence[int], size_hw: Tuple[in
     return channels
 
 
-class IPENSDataManager(VanillaDataManager):
+class ImageReadError(OSError):
+    """An image of the dataset that could not be read while caching; the message names its path."""
+
+
+class PathNamingDataset(InputDataset):
+    """nerfstudio's InputDataset, whose image read errors say which file failed (PIL's do not)."""
+
+    def get_numpy_image(self, image_idx: int) -> NDArray[np.uint8]:
+        try:
+            return super().get_numpy_image(image_idx)
+        except (OSError, SyntaxError, ValueError) as err:
+            path = self._dataparser_outputs.image_filenames[image_idx]
+            raise ImageReadError(f"IPENS: cannot read image {path}: {err}") from err
+
+
+class IPENSDataManager(VanillaDataManager[PathNamingDataset]):
     """VanillaDataManager + the attached masks as per-camera channel maps."""
 
     config: IPENSDataManagerConfig

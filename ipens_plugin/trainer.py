@@ -3,21 +3,30 @@
 A fresh run trains the field for `max_num_iterations` and then lifts, before the final
 checkpoint is written, so the grid is saved with it. With `--load-dir` of a run whose
 field is already trained, it only segments and lifts, then saves.
+
+Before any of it, `ns-train` asks the config to save itself, the first thing it does after
+parsing: the inputs are checked there (`ipens_plugin.checks`, the checks of `ipens-check`), so
+a bad prompts file or image is refused in seconds, before the output folder exists.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Dict, Sequence, Tuple, Type
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
+from rich.markup import escape
 
+from ipens_plugin.checks.preflight import check_inputs
+from ipens_plugin.checks.problems import errors_of
 from ipens_plugin.compat import allow_nerfstudio_checkpoints, flush_denormals
-from ipens_plugin.pipeline import IPENSPipeline
+from ipens_plugin.pipeline import IPENSPipeline, IPENSPipelineConfig
 
 # ns-train imports this module through the method entry point, and every IPENS config.yml
 # names it, so ns-train --load-dir, ns-viewer and ns-export import it too: before torch.load
@@ -35,6 +44,30 @@ class IPENSTrainerConfig(TrainerConfig):
     schedules_follow_iterations: Tuple[str, ...] = ()
     """Optimizer groups whose learning-rate decay is stretched to a `max_num_iterations` longer than
     the preset's, so that a longer run is a longer schedule instead of extra steps at the final rate."""
+
+    def save_config(self) -> None:
+        """Check the inputs first: ns-train makes the output folder and writes config.yml here, and a
+        refused run must leave neither behind."""
+        refuse_bad_inputs(self.pipeline, self.method_name or "ipens")
+        super().save_config()
+
+
+def refuse_bad_inputs(pipeline: IPENSPipelineConfig, method_name: str) -> None:
+    """Run `ipens-check`'s checks on the pipeline's dataset, prompts and masks folder: print the warnings,
+    and on any error print every problem and exit with code 2."""
+    data = Path(pipeline.datamanager.data or pipeline.datamanager.dataparser.data)
+    masks_dir = pipeline.masks_dir if pipeline.segmenter == "masks" else None
+    problems = check_inputs(data, pipeline.prompts, masks_dir, rear_frames=pipeline.rear_frame_check)
+    errors = errors_of(problems)
+    for problem in problems:
+        if problem.severity == "warning":
+            CONSOLE.print(f"[bold]IPENS[/bold]: {escape(problem.line())}")
+    if errors:
+        for problem in errors:
+            print(f"ns-train {method_name}: {problem.line()}", file=sys.stderr)
+        print(f"ns-train {method_name}: refused: {len(errors)} error(s) in the inputs (docs/checks.md); "
+              "nothing was written", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def extend_schedules_to(optimizers: Dict[str, dict], groups: Sequence[str], steps: int) -> None:

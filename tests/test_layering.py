@@ -30,8 +30,11 @@ PURE = {
                      "ipens_plugin.surface.box_depth"],
     "prompting": ["ipens_plugin.prompting.rear_frames", "ipens_plugin.prompting.editor",
                   "ipens_plugin.prompting.autoprompt.generate"],
+    "checks": ["ipens_plugin.checks.cli", "ipens_plugin.checks.preflight"],
 }
 HEAVY = ("nerfstudio", "viser")
+NO_TORCH = ["ipens_plugin.checks.cli", "ipens_plugin.checks.preflight"]
+"""`ipens-check` must answer in a second or two: not even torch is imported."""
 
 
 @pytest.mark.parametrize("layer", sorted(PURE))
@@ -44,6 +47,12 @@ def test_pure_layer_imports_no_framework(layer: str) -> None:
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert result.stdout.strip() == "", f"{layer} ({', '.join(modules)}) pulls in {result.stdout.strip()}"
+
+
+def test_checks_import_no_torch() -> None:
+    code = f"import importlib, sys\nfor name in {NO_TORCH!r}: importlib.import_module(name)\nprint('torch' in sys.modules)\n"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert result.stdout.strip() == "False", f"{', '.join(NO_TORCH)} pull in torch"
 
 
 def module_files() -> Dict[str, Path]:

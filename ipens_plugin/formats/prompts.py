@@ -23,6 +23,13 @@ KNOWN_LABELS = ("grain", "panicle", "leaf", "stem")
 class PromptError(ValueError):
     """A prompts file that does not follow docs/formats.md §2; the message names target and field."""
 
+    def __init__(self, message: str, field: str = "", reason: str = "") -> None:
+        super().__init__(message)
+        self.field = field
+        """JSON path of the faulty field, e.g. "targets[3].prompts[0].point_labels"; '' for the whole file."""
+        self.reason = reason or message
+        """What is wrong, without the field's name (`ipens-check` names the field itself)."""
+
 
 @dataclass(frozen=True)
 class FramePrompt:
@@ -70,14 +77,20 @@ class PromptSet:
         return [(t, p) for t in self.targets for p in t.prompts if p.frame_index == frame_index]
 
 
-def _normalise_path(path: str) -> str:
+def normalise_frame_path(path: str) -> str:
     """'./images/a.png' and 'images/a.png' name the same frame."""
     posix = Path(path).as_posix()
     return posix[2:] if posix.startswith("./") else posix
 
 
-def _fail(target: Any, field_name: str, message: str) -> PromptError:
-    return PromptError(f"prompts: target {target}: field '{field_name}': {message}")
+def _fail(target: Any, position: int, field_name: str, message: str) -> PromptError:
+    path = f"targets[{position}]" + ("" if field_name == "targets" else f".{field_name}")
+    return PromptError(f"prompts: target {target}: field '{field_name}': {message}", field=path,
+                       reason=f"target {target}: {message}")
+
+
+def _top_level(field_name: str, message: str) -> PromptError:
+    return PromptError(f"prompts: field '{field_name}': {message}", field=field_name, reason=message)
 
 
 def parse_prompts(
@@ -85,50 +98,85 @@ def parse_prompts(
 ) -> PromptSet:
     """Validate a decoded prompts document against the dataset and build a PromptSet.
 
+    Raises the first fault `check_prompts` finds (in document order).
+
     Args:
         data: the decoded JSON document.
         frame_paths: `file_path` of every frame of transforms.json, in order.
         image_sizes_wh: (width, height) in pixels of every frame, in order.
     """
+    prompts, errors = check_prompts(data, frame_paths, image_sizes_wh)
+    if errors:
+        raise errors[0]
+    assert prompts is not None
+    return prompts
+
+
+def check_prompts(
+    data: Any, frame_paths: Sequence[str], image_sizes_wh: Sequence[Tuple[int, int]]
+) -> Tuple[Optional[PromptSet], List[PromptError]]:
+    """Every fault of a decoded prompts document, not just the first, and its PromptSet when there is none.
+
+    A user fixing a file by hand should see all of it at once: each target, and each prompt
+    of a target, is checked on its own (one fault each, the first of its fields).
+    """
     if not isinstance(data, dict):
-        raise PromptError("prompts: the file must hold a JSON object with 'version' and 'targets'")
+        return None, [PromptError("prompts: the file must hold a JSON object with 'version' and 'targets'")]
+    errors: List[PromptError] = []
     if data.get("version") != PROMPTS_VERSION:
-        raise PromptError(
-            f"prompts: field 'version': expected {PROMPTS_VERSION}, got {data.get('version')!r}"
-        )
+        errors.append(_top_level("version", f"expected {PROMPTS_VERSION}, got {data.get('version')!r}"))
     raw_targets = data.get("targets")
     if not isinstance(raw_targets, list) or not raw_targets:
-        raise PromptError("prompts: field 'targets': expected a non-empty list")
-    by_path = {_normalise_path(p): i for i, p in enumerate(frame_paths)}
+        return None, [*errors, _top_level("targets", "expected a non-empty list")]
+    by_path = {normalise_frame_path(p): i for i, p in enumerate(frame_paths)}
     seen: Dict[int, int] = {}
     targets: List[TargetPrompts] = []
     for position, raw in enumerate(raw_targets):
-        name = f"#{position}"
-        if not isinstance(raw, dict):
-            raise _fail(name, "targets", "each target must be an object")
-        tid = raw.get("id")
-        if not isinstance(tid, int) or isinstance(tid, bool) or tid <= 0:
-            raise _fail(name, "id", f"expected a positive integer, got {tid!r}")
-        name = f"{tid}"
-        if tid in seen:
-            raise _fail(name, "id", f"duplicate id (also target #{seen[tid]})")
-        seen[tid] = position
-        label = raw.get("label")
-        if not isinstance(label, str) or not label.strip():
-            raise _fail(name, "label", "expected a non-empty string")
-        raw_prompts = raw.get("prompts")
-        if not isinstance(raw_prompts, list) or not raw_prompts:
-            raise _fail(name, "prompts", "expected a non-empty list")
-        prompts = tuple(
-            _parse_frame_prompt(name, k, rp, by_path, len(frame_paths), image_sizes_wh)
-            for k, rp in enumerate(raw_prompts)
-        )
-        targets.append(TargetPrompts(id=tid, label=label.strip(), prompts=prompts))
-    return PromptSet(targets=tuple(targets))
+        try:
+            targets.append(_parse_target(position, raw, seen, by_path, frame_paths, image_sizes_wh, errors))
+        except PromptError as err:
+            errors.append(err)
+    return (None if errors else PromptSet(targets=tuple(targets))), errors
+
+
+def _parse_target(
+    position: int,
+    raw: Any,
+    seen: Dict[int, int],
+    by_path: Dict[str, int],
+    frame_paths: Sequence[str],
+    image_sizes_wh: Sequence[Tuple[int, int]],
+    errors: List[PromptError],
+) -> TargetPrompts:
+    """One target; a fault of the target itself is raised, those of its prompts go to `errors`."""
+    name = f"#{position}"
+    if not isinstance(raw, dict):
+        raise _fail(name, position, "targets", "each target must be an object")
+    tid = raw.get("id")
+    if not isinstance(tid, int) or isinstance(tid, bool) or tid <= 0:
+        raise _fail(name, position, "id", f"expected a positive integer, got {tid!r}")
+    name = f"{tid}"
+    if tid in seen:
+        raise _fail(name, position, "id", f"duplicate id (also target #{seen[tid]})")
+    seen[tid] = position
+    label = raw.get("label")
+    if not isinstance(label, str) or not label.strip():
+        raise _fail(name, position, "label", "expected a non-empty string")
+    raw_prompts = raw.get("prompts")
+    if not isinstance(raw_prompts, list) or not raw_prompts:
+        raise _fail(name, position, "prompts", "expected a non-empty list")
+    prompts = []
+    for k, rp in enumerate(raw_prompts):
+        try:
+            prompts.append(_parse_frame_prompt(name, position, k, rp, by_path, len(frame_paths), image_sizes_wh))
+        except PromptError as err:
+            errors.append(err)
+    return TargetPrompts(id=tid, label=label.strip(), prompts=tuple(prompts))
 
 
 def _parse_frame_prompt(
     target: str,
+    position: int,
     k: int,
     raw: Any,
     by_path: Dict[str, int],
@@ -137,65 +185,71 @@ def _parse_frame_prompt(
 ) -> FramePrompt:
     where = f"prompts[{k}]"
     if not isinstance(raw, dict):
-        raise _fail(target, where, "each prompt must be an object")
+        raise _fail(target, position, where, "each prompt must be an object")
     if ("image" in raw) == ("frame" in raw):
-        raise _fail(target, f"{where}.image/frame", "name the frame by exactly one of 'image' or 'frame'")
+        raise _fail(target, position, f"{where}.image/frame", "name the frame by exactly one of 'image' or 'frame'")
     if "image" in raw:
-        key = _normalise_path(str(raw["image"]))
+        key = normalise_frame_path(str(raw["image"]))
         if key not in by_path:
-            raise _fail(target, f"{where}.image", f"{raw['image']!r} is not a file_path of transforms.json")
+            raise _fail(target, position, f"{where}.image", f"{raw['image']!r} is not a file_path of transforms.json")
         index = by_path[key]
     else:
         index = raw["frame"]
         if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < n_frames:
-            raise _fail(target, f"{where}.frame", f"expected an index in [0, {n_frames - 1}], got {index!r}")
+            raise _fail(target, position, f"{where}.frame", f"expected an index in [0, {n_frames - 1}], got {index!r}")
     width, height = image_sizes_wh[index]
     points = np.zeros((0, 2), dtype=np.float32)
     labels = np.zeros((0,), dtype=np.int64)
     if "points" in raw or "point_labels" in raw:
         if "points" not in raw or "point_labels" not in raw:
-            raise _fail(target, f"{where}.point_labels", "'points' and 'point_labels' must come together")
+            raise _fail(target, position, f"{where}.point_labels", "'points' and 'point_labels' must come together")
         try:
             points = np.asarray(raw["points"], dtype=np.float32).reshape(-1, 2)
             labels = np.asarray(raw["point_labels"], dtype=np.int64).reshape(-1)
         except (TypeError, ValueError) as err:
-            raise _fail(target, f"{where}.points", f"expected [[x, y], ...] pixel pairs ({err})") from err
+            raise _fail(target, position, f"{where}.points", f"expected [[x, y], ...] pixel pairs ({err})") from err
         if len(points) != len(labels):
-            raise _fail(target, f"{where}.point_labels", f"{len(labels)} labels for {len(points)} points")
+            raise _fail(target, position, f"{where}.point_labels", f"{len(labels)} labels for {len(points)} points")
         if not np.isin(labels, (0, 1)).all():
-            raise _fail(target, f"{where}.point_labels", "labels must be 1 (positive) or 0 (negative)")
+            raise _fail(target, position, f"{where}.point_labels", "labels must be 1 (positive) or 0 (negative)")
         outside = ~((points[:, 0] >= 0) & (points[:, 0] < width) & (points[:, 1] >= 0) & (points[:, 1] < height))
         if outside.any():
             bad = points[np.argmax(outside)].tolist()
-            raise _fail(target, f"{where}.points", f"point {bad} lies outside the {width}x{height} image")
+            raise _fail(target, position, f"{where}.points", f"point {bad} lies outside the {width}x{height} image")
     box = None
     if "box" in raw:
         try:
             x0, y0, x1, y1 = (float(v) for v in raw["box"])
         except (TypeError, ValueError) as err:
-            raise _fail(target, f"{where}.box", "expected [x0, y0, x1, y1]") from err
+            raise _fail(target, position, f"{where}.box", "expected [x0, y0, x1, y1]") from err
         if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
-            raise _fail(target, f"{where}.box", f"{raw['box']} is not inside the {width}x{height} image")
+            raise _fail(target, position, f"{where}.box", f"{raw['box']} is not inside the {width}x{height} image")
         box = (x0, y0, x1, y1)
     if box is None and len(points) == 0:
-        raise _fail(target, where, "a prompt needs 'points' with 'point_labels' and/or a 'box'")
+        raise _fail(target, position, where, "a prompt needs 'points' with 'point_labels' and/or a 'box'")
     if box is None and not (labels == 1).any():
-        raise _fail(target, f"{where}.point_labels", "a prompt without a box needs at least one positive point")
+        raise _fail(target, position, f"{where}.point_labels", "a prompt without a box needs at least one positive point")
     return FramePrompt(frame_index=index, points_px=points, point_labels=labels, box_px=box)
+
+
+def read_prompts_document(path: Path) -> Any:
+    """The decoded JSON of a prompts file, or a PromptError naming the file (missing, unreadable, not JSON)."""
+    path = Path(path)
+    if not path.is_file():
+        raise PromptError(f"prompts: file {path} does not exist", reason="the file does not exist")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as err:
+        raise PromptError(f"prompts: cannot read {path}: {err}", reason=f"cannot read the file: {err}") from err
+    except json.JSONDecodeError as err:
+        raise PromptError(f"prompts: {path} is not valid JSON: {err}", reason=f"not valid JSON: {err}") from err
 
 
 def load_prompts(
     path: Path, frame_paths: Sequence[str], image_sizes_wh: Sequence[Tuple[int, int]]
 ) -> PromptSet:
     """Read and validate a prompts file (docs/formats.md §2)."""
-    path = Path(path)
-    if not path.is_file():
-        raise PromptError(f"prompts: file {path} does not exist")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise PromptError(f"prompts: {path} is not valid JSON: {err}") from err
-    return parse_prompts(data, frame_paths, image_sizes_wh)
+    return parse_prompts(read_prompts_document(path), frame_paths, image_sizes_wh)
 
 
 def prompts_to_dict(prompts: PromptSet) -> Dict[str, Any]:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Dict, List, Literal, Union
+from typing import Collection, Dict, List, Literal, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -23,6 +23,37 @@ from ipens_plugin.formats.label_images import MasksError, read_label_png
 from ipens_plugin.formats.prompts import PromptSet
 from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
 from ipens_plugin.segmenters.frames import frame_size_wh, frame_stems
+
+
+def read_frame_mask(path: Path, size_wh: Tuple[int, int], image_name: str) -> np.ndarray:
+    """One frame's label image [H, W], refused unless it has its image's size (`ipens-check` shares this)."""
+    labels = read_label_png(path)
+    width, height = size_wh
+    if labels.shape != (height, width):
+        raise MasksError(
+            f"masks: {path} is {labels.shape[1]}x{labels.shape[0]} px but its image "
+            f"{image_name} is {width}x{height}; masks must be in original resolution"
+        )
+    return labels
+
+
+def ids_not_among(labels: np.ndarray, targets: Collection[int]) -> List[int]:
+    """Sorted ids of a label image that are not among `targets` (0 = none is never one)."""
+    return sorted({int(v) for v in np.unique(labels) if v != 0} - set(targets))
+
+
+def unknown_ids_summary(unknown: Dict[int, List[str]]) -> str:
+    """"5 (in 12 files, e.g. frame_00000.png), ...": ids not among the targets, by the mask files holding them."""
+    return ", ".join(f"{v} (in {len(files)} files, e.g. {files[0]})" for v, files in sorted(unknown.items()))
+
+
+def no_mask_error(masks_dir: Path, stems: Sequence[str]) -> MasksError:
+    """A folder with no mask for any frame: most likely named differently from the images."""
+    example = f"{stems[0]}.png" if stems else "<image stem>.png"
+    return MasksError(
+        f"masks: {masks_dir} holds no mask for any of the {len(stems)} frames "
+        f"(expected files named after the images, e.g. {example})"
+    )
 
 
 class PrecomputedMasksSegmenter(Segmenter):
@@ -57,15 +88,8 @@ class PrecomputedMasksSegmenter(Segmenter):
             path = self.masks_dir / f"{stem}.png"
             if not path.is_file():
                 continue
-            labels = read_label_png(path)
-            width, height = frame_size_wh(frames, index)
-            if labels.shape != (height, width):
-                raise MasksError(
-                    f"masks: {path} is {labels.shape[1]}x{labels.shape[0]} px but its image "
-                    f"{frames.file_path(index)} is {width}x{height}; masks must be in original resolution"
-                )
-            present = {int(v) for v in np.unique(labels) if v != 0}
-            extra = sorted(present - targets)
+            labels = read_frame_mask(path, frame_size_wh(frames, index), frames.file_path(index))
+            extra = ids_not_among(labels, targets)
             if extra:
                 if self.unknown_ids == "error":
                     raise MasksError(
@@ -78,12 +102,8 @@ class PrecomputedMasksSegmenter(Segmenter):
                 labels = np.where(np.isin(labels, extra), 0, labels).astype(np.uint16)
             result[index] = labels
         if not result:
-            example = f"{stems[0]}.png" if stems else "<image stem>.png"
-            raise MasksError(
-                f"masks: {self.masks_dir} holds no mask for any of the {len(stems)} frames "
-                f"(expected files named after the images, e.g. {example})"
-            )
+            raise no_mask_error(self.masks_dir, stems)
         if unknown:
-            summary = ", ".join(f"{v} (in {len(files)} files, e.g. {files[0]})" for v, files in sorted(unknown.items()))
-            warnings.warn(f"masks: ids not among the prompt targets were set to 0: {summary}", stacklevel=2)
+            warnings.warn(f"masks: ids not among the prompt targets were set to 0: {unknown_ids_summary(unknown)}",
+                          stacklevel=2)
         return result

@@ -1,0 +1,1 @@
+"""Pre-flight checks: find every fault in a dataset, its prompts and masks in seconds, before training."""
