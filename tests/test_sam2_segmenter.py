@@ -16,12 +16,13 @@ from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.segmenters.sam2 import (
     DEFAULT_CONFIG,
     SAM2CheckpointError,
+    SAM2Options,
     SAM2Segmenter,
     find_checkpoint,
     init_state_from_frames,
     merge_logits,
-    propagation_plan,
 )
+from ipens_plugin.segmenters.propagation_plan import Pass, propagation_passes
 from segmenter_helpers import moving_discs, prompts_doc, write_dataset
 
 W, H = 80, 56
@@ -38,16 +39,16 @@ def test_random_tiny_sam2_forward_and_reverse_several_objects(tmp_path):
     doc["targets"][0]["prompts"].append({"frame": 1, "box": [4, 12, 36, 44]})  # points + box on one frame
     prompts = parse_prompts(doc, frames.dataset.file_paths, frames.dataset.sizes_wh)
     assert prompts.key_frames() == [1, 4]
-    # frames 0 and 3 are only reached in reverse, 2 and 5 only forward; reverse from 4 is
-    # where SAM2's bfloat16 memory used to fail on a CPU
-    segmenter = SAM2Segmenter(TINY, working_resolution=128, random_init=True, device="cpu")
+    # the targets have their own key frames, so each is tracked in its own inference state, from frame 1
+    # (target 3) and from frame 4 (target 7), forward and in reverse
+    segmenter = SAM2Segmenter(TINY, working_resolution=64, random_init=True, device="cpu")
     assert segmenter.predictor.fill_hole_area == 0  # no CUDA extension here, no per-frame warning
     labels = segmenter.segment(frames, prompts)
     assert sorted(labels) == list(range(N_FRAMES))
     for image in labels.values():
         assert image.shape == (H, W) and image.dtype == np.uint16
         assert set(np.unique(image).tolist()) <= {0, 3, 7}
-    assert "image_size=128" in segmenter.cache_key() and "random" in segmenter.cache_key()
+    assert "image_size=64" in segmenter.cache_key() and "random" in segmenter.cache_key()
 
     # the in-memory state has the keys SAM2's own init_state builds from a JPEG folder,
     # and its frames are preprocessed exactly like SAM2's loader does
@@ -59,7 +60,7 @@ def test_random_tiny_sam2_forward_and_reverse_several_objects(tmp_path):
     ours = init_state_from_frames(segmenter.predictor, frames)
     assert set(ours) == set(official)
     assert (ours["video_height"], ours["video_width"]) == (official["video_height"], official["video_width"])
-    tensor, height, width = _load_img_as_tensor(str(frames.image_path(2)), 128)
+    tensor, height, width = _load_img_as_tensor(str(frames.image_path(2)), 64)
     mean = torch.tensor([0.485, 0.456, 0.406])[:, None, None]
     std = torch.tensor([0.229, 0.224, 0.225])[:, None, None]
     expected = (tensor.float() - mean) / std
@@ -102,12 +103,13 @@ def test_merge_logits_takes_the_largest_positive_logit():
     assert labels.dtype == np.uint16
 
 
-def test_propagation_plan_covers_every_frame_once_from_its_nearest_key():
+def test_propagation_passes_cover_every_frame_once_from_its_nearest_key():
     n = 20
-    plan = propagation_plan([12, 3, 7], n)
+    passes = propagation_passes([12, 3, 7], n)
     covered = {}
-    for start, count, reverse in plan:
-        frames = range(start, start - count - 1, -1) if reverse else range(start, start + count + 1)
+    for step in passes:
+        start, count = step.start, step.count
+        frames = range(start, start - count - 1, -1) if step.reverse else range(start, start + count + 1)
         for f in frames:
             if f not in (3, 7, 12):
                 assert f not in covered
@@ -115,4 +117,18 @@ def test_propagation_plan_covers_every_frame_once_from_its_nearest_key():
     assert sorted(covered) == list(range(n))
     for f, start in covered.items():
         assert abs(f - start) == min(abs(f - k) for k in (3, 7, 12))
-    assert propagation_plan([0], 5) == [(0, 4, False)]
+    assert propagation_passes([0], 5) == [Pass(0, 4, False)]
+
+
+def test_options_reach_the_segmenter_and_its_cache_key(tmp_path):
+    checkpoint = tmp_path / "sam2.1_hiera_tiny.pt"
+    checkpoint.write_bytes(b"x")  # looked up, not loaded until the model is needed
+    options = SAM2Options(config=TINY, checkpoint=checkpoint, working_resolution=256, precision="bfloat16",
+                          offload_state_to_cpu=True, frame_order="dataset", circular=False)
+    segmenter = SAM2Segmenter.from_options(options, device="cpu")
+    assert (segmenter.offload_state_to_cpu, segmenter.frame_order, segmenter.circular) == (True, "dataset", False)
+    key = segmenter.cache_key()
+    for part in ("image_size=256", "precision=autocast-bfloat16", "order=dataset", "circular=false", "plan="):
+        assert part in key
+    with pytest.raises(ValueError, match="precision"):
+        SAM2Segmenter(TINY, checkpoint=checkpoint, precision="float16")

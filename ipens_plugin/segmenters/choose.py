@@ -49,9 +49,7 @@ def make_segmenter(
 
         return PrecomputedMasksSegmenter(masks_folder(masks_dir), unknown_ids="drop")
     if name == "sam2":
-        return SAM2Segmenter(
-            config=sam2.config, checkpoint=sam2.checkpoint, working_resolution=sam2.working_resolution, device=device
-        )
+        return SAM2Segmenter.from_options(sam2, device=device)
     from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
 
     return WeightFreeSegmenter(views(), weightfree)

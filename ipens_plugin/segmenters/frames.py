@@ -17,7 +17,9 @@ class DatasetFrameSource:
     """The images of a nerfstudio dataset by frame index (implements FrameSource).
 
     Images are decoded on demand with OpenCV (any depth or alpha is dropped: 8-bit RGB),
-    in their original resolution, and checked against the size in transforms.json,
+    in their original resolution and stored pixel order: an EXIF orientation tag is
+    ignored, as nerfstudio's and PIL's loaders ignore it, so masks line up with the images
+    the field is trained on. They are checked against the size in transforms.json,
     since prompts and masks are validated against that size. `cache_size` keeps the
     most recently read images in memory (0 = no cache); segmenters visit frames
     several times (forward and reverse passes), so a few frames of cache pay off.
@@ -52,7 +54,7 @@ class DatasetFrameSource:
             self._cache.move_to_end(index)
             return cached
         path = self.image_path(index)
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if bgr is None:
             raise DatasetError(f"frames: cannot read image {path} (frame {index})")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -68,6 +70,30 @@ class DatasetFrameSource:
             while len(self._cache) > self.cache_size:
                 self._cache.popitem(last=False)
         return rgb
+
+    def camera_centres(self) -> np.ndarray:
+        """[F, 3] camera centres in the dataset frame, transforms.json order."""
+        return self.dataset.c2w[:, :3, 3]
+
+
+class ReorderedFrames:
+    """Frames of another FrameSource in another order: index i is frame `order[i]` there (a video's time order)."""
+
+    def __init__(self, frames: FrameSource, order: Sequence[int]) -> None:
+        self.frames = frames
+        self.order = tuple(int(i) for i in order)
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def image(self, index: int) -> np.ndarray:
+        return self.frames.image(self.order[index])
+
+    def file_path(self, index: int) -> str:
+        return self.frames.file_path(self.order[index])
+
+    def size_wh(self, index: int) -> Tuple[int, int]:
+        return frame_size_wh(self.frames, self.order[index])
 
 
 def frame_size_wh(frames: FrameSource, index: int) -> Tuple[int, int]:

@@ -3,9 +3,11 @@
 Layout: `<cache_root>/<key>/<image stem>.png` (uint16, docs/formats.md §3, so a cache folder
 is itself a valid `--pipeline.masks-dir`) plus `<key>/meta.json` (the key parts and the
 frame index of every file). The key is a hash of the canonical JSON of its parts:
-the dataset (image paths with sizes and mtimes, or content hashes), the prompts
-(docs/formats.md §2 JSON), the segmenter settings (`Segmenter.cache_key()`) and the residual
-settings. Any change gives a new key and a recomputation; old entries are left alone.
+the dataset (image paths with sizes and mtimes, or content hashes, and the camera poses,
+which decide SAM2's frame order and whether the orbit closes), the prompts (docs/formats.md
+§2 JSON), the segmenter settings (`Segmenter.cache_key()`, e.g. SAM2's precision and plan
+version) and the residual settings. Any change gives a new key and a recomputation; old
+entries are left alone.
 
 A cache entry is written into a temporary folder beside it and renamed into place, so
 a crash never leaves a half-written entry that a later run would trust.
@@ -68,6 +70,12 @@ def dataset_fingerprint(dataset: DatasetFrames, content_hash: bool = False) -> L
     return entries
 
 
+def cameras_fingerprint(dataset: DatasetFrames) -> str:
+    """sha256 of the camera-to-world poses (rounded to 1e-9, so a re-read file gives the same key)."""
+    poses = np.ascontiguousarray(np.round(np.asarray(dataset.c2w, dtype=np.float64), 9)) + 0.0  # no -0.0
+    return hashlib.sha256(poses.tobytes()).hexdigest()
+
+
 def mask_cache_key_parts(
     dataset: DatasetFrames,
     prompts: PromptSet,
@@ -75,9 +83,10 @@ def mask_cache_key_parts(
     residual: ResidualConfig,
     content_hash: bool = False,
 ) -> Dict[str, Any]:
-    """The key parts the pipeline uses: dataset, prompts, segmenter and residual settings."""
+    """The key parts the pipeline uses: dataset (images and cameras), prompts, segmenter and residual settings."""
     return {
         "dataset": dataset_fingerprint(dataset, content_hash=content_hash),
+        "cameras": cameras_fingerprint(dataset),
         "prompts": prompts_to_dict(prompts),
         "segmenter": segmenter.cache_key(),
         "residual": residual.cache_key(),

@@ -2,20 +2,31 @@
 
 Uses the official `sam2` package (1.1.0): `build_sam2_video_predictor`,
 `add_new_points_or_box` and `propagate_in_video`. Every target is one SAM2 object
-(object id = target id), all prompted on their key frames in one inference state.
-Each frame is then taken from its nearest key frame: forward from a key frame up to
-the midpoint to the next one, in reverse down to the midpoint to the previous one
-(and to the ends of the sequence before the first and after the last key frame).
-Per frame, the objects' logits (at original pixel size) are merged into one label
-image: the object with the largest logit wins where that logit is > 0.
+(object id = target id). SAM2 treats a frame's index as time, so the frames are put in
+capture order first (`capture_order.py`; a camera path that is not continuous is an
+error). Targets are grouped by their own set of key frames, and each group is tracked in
+its own inference state, so every frame of every target is carried from that target's
+own nearest key frame (`propagation_plan.py`, which says why); on a closed orbit the
+frames after the last key frame are carried on from the first. Prompts are added frame
+by frame: SAM2 caches the image features of one frame only
+(`SAM2VideoPredictor._get_image_feature`), so K key frames cost K backbone passes
+whatever the number of targets. Per frame, the objects' logits (at original pixel size)
+of all groups are merged into one label image: the object with the largest logit wins
+where that logit is > 0.
 
-Two things differ from SAM2's own demo path:
-- Frames come from a FrameSource, not a JPEG folder: `init_state_from_frames` builds
-  the same inference state as `SAM2VideoPredictor.init_state`, with a lazy frame list
-  that resizes and normalises each image exactly as SAM2's loader does.
-- On a CPU, memory features are kept in float32 (`FloatMemorySAM2VideoPredictor`) since
-  SAM2 stores them as bfloat16 and mixed-dtype memory attention fails there; and hole
-  filling is off when the CUDA extension `sam2._C` is missing (it would warn every frame).
+Precision: on CUDA SAM2 runs under `torch.autocast("cuda", dtype=torch.bfloat16)`, as
+sam2's own `benchmark.py` does. SAM2 stores every frame's memory features as bfloat16
+(`_run_single_frame_inference`, `_run_memory_encoder`); without autocast, memory attention
+then gets bfloat16 against float32 weights whenever no float32 object pointer joins the
+memory (a reverse pass from a frame where an object has no prompt at or after it), so
+whenever autocast is off, whatever the device, the memory is kept in float32
+(`IPENSVideoPredictor`).
+
+Frames come from a FrameSource, not a JPEG folder: `init_state_from_frames` builds the
+same inference state as `SAM2VideoPredictor.init_state`, with a lazy frame list that
+resizes and normalises each image exactly as SAM2's loader does. SAM2's small-hole
+filling needs its CUDA-only `_C` extension; it is on where that runs (CUDA with `_C`) and
+off elsewhere, with one warning where CUDA lacks `_C`.
 
 Checkpoints cannot be downloaded at run time. The checkpoint is looked up, in order:
 the `checkpoint` argument; `$IPENS_SAM2_CHECKPOINT` (a .pt file, or a folder holding
@@ -25,11 +36,13 @@ it); `~/.cache/ipens/sam2/<name>.pt`, where <name> follows the config (e.g.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, ContextManager, Dict, List, Literal, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -37,7 +50,9 @@ from PIL import Image
 
 from ipens_plugin.formats.prompts import PromptSet
 from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
-from ipens_plugin.segmenters.frames import frame_size_wh
+from ipens_plugin.segmenters.capture_order import CaptureOrder, camera_path_breaks, capture_order
+from ipens_plugin.segmenters.frames import DatasetFrameSource, ReorderedFrames, frame_size_wh
+from ipens_plugin.segmenters.propagation_plan import PLAN_VERSION, GroupPlan, plan_groups
 
 DEFAULT_CONFIG = "configs/sam2.1/sam2.1_hiera_l.yaml"
 CHECKPOINT_ENV = "IPENS_SAM2_CHECKPOINT"
@@ -45,6 +60,9 @@ CHECKPOINT_DIR = Path("~/.cache/ipens/sam2")
 # SAM2's loader normalises with the ImageNet mean and std (sam2.utils.misc.load_video_frames).
 IMG_MEAN = (0.485, 0.456, 0.406)
 IMG_STD = (0.229, 0.224, 0.225)
+
+Precision = Literal["auto", "bfloat16", "float32"]
+FrameOrder = Literal["capture", "dataset"]
 
 
 @dataclass
@@ -57,6 +75,15 @@ class SAM2Options:
     """Checkpoint file; None looks in $IPENS_SAM2_CHECKPOINT, then ~/.cache/ipens/sam2/."""
     working_resolution: Optional[int] = None
     """Square input size SAM2 runs at (its default is 1024); masks still come back in original pixels."""
+    precision: Precision = "auto"
+    """auto: bfloat16 autocast on CUDA (as SAM2's own benchmark), float32 elsewhere."""
+    offload_state_to_cpu: bool = False
+    """Keep SAM2's per-frame memory in CPU memory (for hundreds of targets on a small GPU; slower)."""
+    frame_order: FrameOrder = "capture"
+    """capture: sort frames by the numbers in their file names and check the camera path is continuous;
+    dataset: transforms.json order as it is, unchecked."""
+    circular: Optional[bool] = None
+    """Track across the seam of a closed orbit (last frame next to the first); None: when the cameras close the loop."""
 
 
 class SAM2CheckpointError(FileNotFoundError):
@@ -106,36 +133,80 @@ def cuda_extension_available() -> bool:
     return True
 
 
+def autocast_dtype(precision: Precision, device: Union[str, torch.device]) -> Optional[torch.dtype]:
+    """The autocast dtype SAM2 runs under (None: no autocast, float32 throughout)."""
+    device_type = torch.device(device).type
+    if precision == "bfloat16" or (precision == "auto" and device_type == "cuda"):
+        return torch.bfloat16
+    if precision in ("auto", "float32"):
+        return None
+    raise ValueError(f"sam2: precision must be auto, bfloat16 or float32, got {precision!r}")
+
+
+def precision_context(precision: Precision, device: Union[str, torch.device]) -> ContextManager[Any]:
+    """`torch.autocast` for `precision` on `device`, or a no-op for float32."""
+    dtype = autocast_dtype(precision, device)
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+def hole_filling_available(device: Union[str, torch.device]) -> bool:
+    """SAM2's hole filling runs only on CUDA tensors, through `_C` (`sam2.utils.misc.get_connected_components`)."""
+    return torch.device(device).type == "cuda" and cuda_extension_available()
+
+
 @lru_cache(maxsize=1)
-def _float_memory_predictor_class() -> type:
+def _predictor_class() -> type:
     from sam2.sam2_video_predictor import SAM2VideoPredictor
 
-    class FloatMemorySAM2VideoPredictor(SAM2VideoPredictor):
-        """SAM2VideoPredictor that keeps memory features in float32 on a CPU.
+    class IPENSVideoPredictor(SAM2VideoPredictor):
+        """SAM2VideoPredictor with float32 memory whenever autocast is off, and prompt calls that return no masks.
 
-        SAM2 casts each frame's `maskmem_features` to bfloat16 before storing it (to save
-        GPU memory); on a CPU, without autocast, memory attention then mixes float32 and
-        bfloat16 and fails. These two methods are the only places SAM2 stores them.
+        Memory: SAM2 casts each frame's `maskmem_features` to bfloat16 before storing it (to
+        save GPU memory); without autocast, memory attention then mixes float32 and bfloat16
+        and fails unless a float32 object pointer joins the memory (module docstring).
+        `_run_single_frame_inference` and `_run_memory_encoder` are the only places SAM2
+        stores them. Under autocast they stay bfloat16.
+
+        Prompts: every `add_new_points_or_box` call consolidates the masks of *all* objects
+        at the video's resolution for its return value (`_consolidate_temp_output_across_obj`
+        with `consolidate_at_video_res=True`), which IPENS never reads: T targets on K frames
+        cost T²·K full-resolution masks. On 2 shared CPU cores (hiera-t at 64 px, 1280×720
+        frames, 120 targets on 2 frames, one run each) prompting took 294 CPU-s with them and
+        30 without; at 30 targets the difference was lost in the load's noise. In sam2 1.1.0
+        only the prompt calls consolidate at video resolution; propagation reads each
+        object's own outputs, so the masks it yields are unchanged (tests/test_sam2_model.py).
         """
+
+        def _float_memory(self, features: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+            if features is None or torch.is_autocast_enabled(self.device.type):
+                return features
+            return features.float()
 
         def _run_single_frame_inference(self, *args: Any, **kwargs: Any) -> Tuple[Dict[str, Any], torch.Tensor]:
             out, pred_masks = super()._run_single_frame_inference(*args, **kwargs)
-            if out["maskmem_features"] is not None and self.device.type == "cpu":
-                out["maskmem_features"] = out["maskmem_features"].float()
+            out["maskmem_features"] = self._float_memory(out["maskmem_features"])
             return out, pred_masks
 
         def _run_memory_encoder(self, *args: Any, **kwargs: Any) -> Tuple[torch.Tensor, Any]:
             features, pos_enc = super()._run_memory_encoder(*args, **kwargs)
-            if self.device.type == "cpu":
-                features = features.float()
-            return features, pos_enc
+            return self._float_memory(features), pos_enc
 
-    return FloatMemorySAM2VideoPredictor
+        def _consolidate_temp_output_across_obj(
+            self, inference_state: Dict[str, Any], frame_idx: int, is_cond: bool, consolidate_at_video_res: bool = False
+        ) -> Dict[str, torch.Tensor]:
+            if not consolidate_at_video_res:
+                return super()._consolidate_temp_output_across_obj(inference_state, frame_idx, is_cond, False)
+            size = (0, 1, inference_state["video_height"], inference_state["video_width"])
+            return {"pred_masks_video_res": torch.empty(size, device=inference_state["storage_device"])}
+
+    return IPENSVideoPredictor
 
 
-def float_memory_predictor(**kwargs: Any) -> Any:
-    """Hydra `_target_` for the model: a FloatMemorySAM2VideoPredictor (sam2 imported only here)."""
-    return _float_memory_predictor_class()(**kwargs)
+def ipens_video_predictor(**kwargs: Any) -> Any:
+    """Hydra `_target_` for the model: an IPENSVideoPredictor (sam2 imported only here)."""
+    return _predictor_class()(**kwargs)
 
 
 def _check_image_size(image_size: int) -> None:
@@ -163,7 +234,7 @@ def build_predictor(
     from sam2.build_sam import build_sam2_video_predictor
 
     ckpt_path = None if random_init else str(find_checkpoint(config, checkpoint))
-    overrides = [f"++model._target_={__name__}.{float_memory_predictor.__name__}"]
+    overrides = [f"++model._target_={__name__}.{ipens_video_predictor.__name__}"]
     if image_size is not None:
         _check_image_size(image_size)
         overrides.append(f"++model.image_size={int(image_size)}")
@@ -171,9 +242,16 @@ def build_predictor(
         config, ckpt_path=ckpt_path, device=str(device), hydra_overrides_extra=overrides
     )
     # build_sam2_video_predictor appends its own `fill_hole_area=8` after any override we
-    # pass, and the constructor only stores the value, so switch it off here.
-    if not cuda_extension_available():
+    # pass, and the constructor only stores the value, so switch it off here where it
+    # cannot run (it would warn on every frame, sam2.utils.misc.fill_holes_in_mask_scores).
+    if not hole_filling_available(device):
         predictor.fill_hole_area = 0
+        if torch.device(device).type == "cuda":
+            warnings.warn(
+                "sam2: its CUDA extension sam2._C is not installed, so small holes in SAM2's masks are not "
+                "filled (residual handling fills them anyway); reinstall sam2 with SAM2_BUILD_CUDA=1 to have it",
+                stacklevel=2,
+            )
     return predictor
 
 
@@ -242,41 +320,58 @@ def init_state_from_frames(predictor: Any, frames: FrameSource, offload_state_to
     return state
 
 
-def merge_logits(obj_ids: List[int], logits: torch.Tensor) -> np.ndarray:
-    """[N, 1, H, W] (or [N, H, W]) object logits -> [H, W] uint16 label image.
+def best_object(obj_ids: Sequence[int], logits: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """[N, 1, H, W] (or [N, H, W]) object logits -> ([H, W] largest logit, [H, W] int64 label).
 
-    A pixel gets the id of the object with the largest logit, if that logit is > 0;
+    A pixel's label is the id of the object with the largest logit, if that logit is > 0;
     otherwise 0. Ties go to the object listed first.
     """
     scores = logits.reshape(len(obj_ids), *logits.shape[-2:]).float()
     best, index = scores.max(dim=0)
-    ids = torch.tensor(obj_ids, dtype=torch.int64, device=scores.device)
-    labels = torch.where(best > 0, ids[index], torch.zeros_like(index))
-    return labels.cpu().numpy().astype(np.uint16)
+    ids = torch.tensor(list(obj_ids), dtype=torch.int64, device=scores.device)
+    return best, torch.where(best > 0, ids[index], torch.zeros_like(index))
 
 
-def propagation_plan(key_frames: List[int], n_frames: int) -> List[Tuple[int, int, bool]]:
-    """(start frame, number of further frames, reverse) passes so every frame comes from its nearest key frame.
+def merge_logits(obj_ids: Sequence[int], logits: torch.Tensor) -> np.ndarray:
+    """[N, 1, H, W] (or [N, H, W]) object logits -> [H, W] uint16 label image (`best_object`)."""
+    return best_object(obj_ids, logits)[1].cpu().numpy().astype(np.uint16)
 
-    Between key frames a and b, frames a..(a+b)//2 go forward from a and the rest in
-    reverse from b; before the first key frame in reverse, after the last forward.
+
+class MergedLabels:
+    """Label images merged over several SAM2 runs (one per key-frame group): the largest logit wins.
+
+    Per frame it keeps the label image and the winning logit (6 bytes a pixel and frame in
+    all). Within one run ties go to the target earlier in the prompts file; between runs to
+    the run merged first.
     """
-    keys = sorted(set(key_frames))
-    if not keys:
-        raise ValueError("sam2: no key frames")
-    plan: List[Tuple[int, int, bool]] = []
-    for i, key in enumerate(keys):
-        low = 0 if i == 0 else (keys[i - 1] + key) // 2 + 1
-        high = n_frames - 1 if i == len(keys) - 1 else (key + keys[i + 1]) // 2
-        if key > low:
-            plan.append((key, key - low, True))
-        plan.append((key, high - key, False))
-    return plan
+
+    def __init__(self, target_ids: Sequence[int]) -> None:
+        self.rank = {int(target_id): k for k, target_id in enumerate(target_ids)}
+        self.labels: Dict[int, np.ndarray] = {}
+        self.scores: Dict[int, torch.Tensor] = {}
+
+    def add(self, frame: int, obj_ids: Sequence[int], logits: torch.Tensor) -> None:
+        """Merge one run's [N, 1, H, W] logits of dataset frame `frame` (objects in SAM2's order)."""
+        order = sorted(range(len(obj_ids)), key=lambda k: self.rank[int(obj_ids[k])])
+        best, labels = best_object([int(obj_ids[k]) for k in order], logits[order])
+        score = torch.where(labels > 0, best, torch.zeros_like(best)).cpu()
+        labels = labels.cpu()
+        if frame in self.labels:
+            wins = score > self.scores[frame]
+            score = torch.where(wins, score, self.scores[frame])
+            labels = torch.where(wins, labels, torch.from_numpy(self.labels[frame].astype(np.int64)))
+        self.scores[frame] = score
+        self.labels[frame] = labels.numpy().astype(np.uint16)
+
+    def result(self) -> FrameLabels:
+        return dict(sorted(self.labels.items()))
 
 
-def _grouped_prompts(
-    prompts: PromptSet,
-) -> List[Tuple[int, int, np.ndarray, np.ndarray, Optional[np.ndarray]]]:
+PromptInput = Tuple[int, int, np.ndarray, np.ndarray, Optional[np.ndarray]]
+"""(target id, dataset frame, points [P, 2] px, point labels [P], box [4] px or None)."""
+
+
+def _grouped_prompts(prompts: PromptSet) -> List[PromptInput]:
     """One SAM2 input per (target, frame): points of all its prompts there together, at most one box.
 
     SAM2 replaces an object's inputs on a frame at each call (a box must come first),
@@ -299,6 +394,18 @@ def _grouped_prompts(
     return grouped
 
 
+def frames_in_capture_order(frames: FrameSource, frame_order: FrameOrder = "capture") -> CaptureOrder:
+    """The capture order of `frames` (capture_order.py); poses come from a DatasetFrameSource, else none."""
+    file_paths = [frames.file_path(k) for k in range(len(frames))]
+    centres = frames.camera_centres() if isinstance(frames, DatasetFrameSource) else None
+    if frame_order == "capture":
+        return capture_order(file_paths, centres)
+    if frame_order == "dataset":
+        closed = centres is not None and camera_path_breaks(centres)[1]
+        return CaptureOrder(tuple(range(len(frames))), "transforms.json", closed_loop=closed)
+    raise ValueError(f"sam2: frame_order must be capture or dataset, got {frame_order!r}")
+
+
 class SAM2Segmenter(Segmenter):
     """Frames + prompts -> per-frame label images with the SAM2 video predictor."""
 
@@ -311,6 +418,9 @@ class SAM2Segmenter(Segmenter):
         device: Optional[str] = None,
         working_resolution: Optional[int] = None,
         offload_state_to_cpu: bool = False,
+        precision: Precision = "auto",
+        frame_order: FrameOrder = "capture",
+        circular: Optional[bool] = None,
         random_init: bool = False,
     ) -> None:
         """
@@ -323,6 +433,9 @@ class SAM2Segmenter(Segmenter):
                 `image_size`, default 1024; a multiple of 32). Masks are always returned
                 at original pixel size.
             offload_state_to_cpu: keep SAM2's per-frame memory on the CPU (saves GPU memory).
+            precision: auto (bfloat16 autocast on CUDA, float32 elsewhere), bfloat16 or float32.
+            frame_order: capture (file-name numbers, checked camera path) or dataset (as listed).
+            circular: track across a closed orbit's seam; None decides from the cameras.
             random_init: random weights, no checkpoint (plumbing tests only).
         """
         self.config = config
@@ -331,9 +444,27 @@ class SAM2Segmenter(Segmenter):
             _check_image_size(working_resolution)
         self.working_resolution = working_resolution
         self.offload_state_to_cpu = offload_state_to_cpu
+        autocast_dtype(precision, self.device)  # a bad value fails here, not after the model is built
+        self.precision = precision
+        self.frame_order = frame_order
+        self.circular = circular
         self.random_init = random_init
         self.checkpoint = None if random_init else find_checkpoint(config, checkpoint)
         self._predictor: Any = None
+
+    @classmethod
+    def from_options(cls, options: SAM2Options, device: Optional[str] = None) -> "SAM2Segmenter":
+        """The segmenter `--pipeline.sam2.*` describes."""
+        return cls(
+            config=options.config,
+            checkpoint=options.checkpoint,
+            device=device,
+            working_resolution=options.working_resolution,
+            offload_state_to_cpu=options.offload_state_to_cpu,
+            precision=options.precision,
+            frame_order=options.frame_order,
+            circular=options.circular,
+        )
 
     def cache_key(self) -> str:
         if self.random_init:
@@ -341,8 +472,14 @@ class SAM2Segmenter(Segmenter):
         else:
             stat = Path(self.checkpoint).stat()
             weights = f"{Path(self.checkpoint).resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-        holes = "on" if cuda_extension_available() else "off"
-        return f"sam2({self.config};{weights};image_size={self.working_resolution or 'default'};fill_holes={holes})"
+        holes = "on" if hole_filling_available(self.device) else "off"
+        dtype = autocast_dtype(self.precision, self.device)
+        precision = "float32" if dtype is None else f"autocast-{str(dtype).replace('torch.', '')}"
+        circular = "auto" if self.circular is None else str(self.circular).lower()
+        return (
+            f"sam2({self.config};{weights};image_size={self.working_resolution or 'default'};fill_holes={holes};"
+            f"precision={precision};plan={PLAN_VERSION};order={self.frame_order};circular={circular})"
+        )
 
     @property
     def predictor(self) -> Any:
@@ -352,23 +489,41 @@ class SAM2Segmenter(Segmenter):
             )
         return self._predictor
 
+    def plan(self, frames: FrameSource, prompts: PromptSet) -> List[GroupPlan]:
+        """The per-group videos and passes for `prompts` over `frames` (fails fast on a broken frame order)."""
+        order = frames_in_capture_order(frames, self.frame_order)
+        circular = order.closed_loop if self.circular is None else self.circular
+        key_frames = {t.id: [p.frame_index for p in t.prompts] for t in prompts.targets}
+        return plan_groups(key_frames, order.frames, circular)
+
     def segment(self, frames: FrameSource, prompts: PromptSet) -> FrameLabels:
+        plans = self.plan(frames, prompts)
         predictor = self.predictor
-        state = init_state_from_frames(predictor, frames, self.offload_state_to_cpu)
-        with torch.inference_mode():
-            for target_id, frame_idx, points, labels, box in _grouped_prompts(prompts):
-                predictor.add_new_points_or_box(
-                    state,
-                    frame_idx=frame_idx,
-                    obj_id=target_id,
-                    points=points if len(points) else None,
-                    labels=labels if len(points) else None,
-                    box=box,
+        inputs = _grouped_prompts(prompts)
+        merged = MergedLabels(prompts.ids)
+        with torch.inference_mode(), precision_context(self.precision, self.device):
+            for plan in plans:
+                video = ReorderedFrames(frames, plan.video_frames)
+                video_index = {frame: j for j, frame in enumerate(plan.video_frames)}
+                state = init_state_from_frames(predictor, video, self.offload_state_to_cpu)
+                # frame by frame, so each key frame goes through the image encoder once
+                mine = sorted(
+                    (item for item in inputs if item[0] in plan.target_ids),
+                    key=lambda item: (video_index[item[1]], plan.target_ids.index(item[0])),
                 )
-            result: FrameLabels = {}
-            for start, count, reverse in propagation_plan(prompts.key_frames(), len(frames)):
-                for frame_idx, obj_ids, logits in predictor.propagate_in_video(
-                    state, start_frame_idx=start, max_frame_num_to_track=count, reverse=reverse
-                ):
-                    result[int(frame_idx)] = merge_logits(list(obj_ids), logits)
-        return dict(sorted(result.items()))
+                for target_id, frame_idx, points, labels, box in mine:
+                    predictor.add_new_points_or_box(
+                        state,
+                        frame_idx=video_index[frame_idx],
+                        obj_id=target_id,
+                        points=points if len(points) else None,
+                        labels=labels if len(points) else None,
+                        box=box,
+                    )
+                for step in plan.passes:
+                    for frame_idx, obj_ids, logits in predictor.propagate_in_video(
+                        state, start_frame_idx=step.start, max_frame_num_to_track=step.count, reverse=step.reverse
+                    ):
+                        merged.add(plan.video_frames[int(frame_idx)], list(obj_ids), logits)
+                del state
+        return merged.result()
