@@ -57,7 +57,9 @@ def refuse_bad_inputs(pipeline: IPENSPipelineConfig, method_name: str) -> None:
     and on any error print every problem and exit with code 2."""
     data = Path(pipeline.datamanager.data or pipeline.datamanager.dataparser.data)
     masks_dir = pipeline.masks_dir if pipeline.segmenter == "masks" else None
-    problems = check_inputs(data, pipeline.prompts, masks_dir, rear_frames=pipeline.rear_frame_check)
+    sam2_order = pipeline.segmenter == "sam2" and pipeline.sam2.frame_order == "capture"
+    problems = check_inputs(data, pipeline.prompts, masks_dir, rear_frames=pipeline.rear_frame_check,
+                            capture_order=sam2_order)
     errors = errors_of(problems)
     for problem in problems:
         if problem.severity == "warning":

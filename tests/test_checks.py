@@ -333,3 +333,23 @@ def test_a_missing_dataset_folder_is_an_error_in_json(tmp_path: Path, capsys) ->
     code = main([str(tmp_path / "nope"), "--json"])
     report = json.loads(capsys.readouterr().out)
     assert code == 2 and report["problems"][0]["where"] == str(tmp_path / "nope")
+
+
+def test_a_frame_order_sam2_cannot_track_is_refused_before_training(scene: Path) -> None:
+    """For SAM2 (it treats frame order as time) the pre-flight refuses shuffled frames whose names carry no
+    numbers; the other segmenters do not care, so without `capture_order` nothing is said."""
+    meta = _meta(scene)
+    order = np.random.default_rng(0).permutation(len(meta["frames"]))
+    frames = []
+    for k in order:
+        frame = dict(meta["frames"][k])
+        new_name = f"images/view_{chr(ord('a') + int(k))}.png"
+        (scene / frame["file_path"]).rename(scene / new_name)
+        frame["file_path"] = new_name
+        frames.append(frame)
+    meta["frames"] = frames
+    _write_meta(scene, meta)
+    refused = [p for p in check_inputs(scene, capture_order=True) if p.severity == "error"]
+    assert len(refused) == 1 and refused[0].where.endswith("transforms.json: frames")
+    assert "frame order" in refused[0].message and "--pipeline.sam2.frame-order dataset" in refused[0].message
+    assert not [p for p in check_inputs(scene) if p.severity == "error"]

@@ -12,6 +12,7 @@ import numpy as np
 
 from ipens_plugin.checks.problems import Problem, error, located, warning
 from ipens_plugin.geometry.cameras import share_of_cameras_seeing
+from ipens_plugin.segmenters.capture_order import FrameOrderError, capture_order
 from ipens_plugin.formats.dataset import DatasetFrames
 from ipens_plugin.formats.prompts import PromptSet
 
@@ -142,3 +143,13 @@ def click_problems(frames: DatasetFrames, prompts: PromptSet, prompts_where: str
                         f"(the plant's box is what {MIN_VIEW_SHARE:.0%} see): a click on the background?",
                     ))
     return problems
+
+
+def capture_order_problems(frames: DatasetFrames) -> List[Problem]:
+    """An error when the frames, in the capture order SAM2 would track them in, make the camera jump
+    (segmenters/capture_order.py): found here, before training, rather than after it."""
+    try:
+        capture_order(frames.file_paths, frames.c2w[:, :3, 3])
+    except FrameOrderError as err:
+        return [error(located(frames.root / "transforms.json", "frames"), str(err))]
+    return []
