@@ -5,15 +5,17 @@ independently, by the truth (each exported point takes the instance of the neare
 ground-truth surface sample within 0.5 cm, else none); IoU, precision, recall and F1 are
 counted on those points per instance and summed per class (Tables 5-6).
 
-Targets (issue 4):
-- `masks` segmenter fed ground-truth masks: IoU >= 0.85 leaf/stem/panicle, >= 0.60 grain.
+Targets (issues 4 and 21):
+- `masks` segmenter fed ground-truth masks: IoU >= 0.85 leaf/stem/panicle, >= 0.60 grain, and no
+  prompted target exported empty, also on `rice-high` (60 portrait frames of 300x400 px whose
+  panicle stands at the top edge, `ipens-synth --framing high`).
 - weight-free segmenter from the recorded prompts: mIoU(grain, leaf, stem) >= 0.64 on rice,
   mIoU(panicle, leaf, stem) >= 0.90 on wheat.
 - speed, one run, same scene: linear >= 10x faster than SGD; 16 targets <= 1.5x the time
   of 1 target; lifting <= 2x one no-grad render pass over the same rays.
 
-    .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--skip-weightfree | --only-weightfree] [--skip-timing]
-        [--refine-min-gain 0.3]
+    .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--scenes rice wheat rice-high]
+        [--skip-weightfree | --only-weightfree] [--skip-timing] [--refine-min-gain 0.3]
 """
 
 from __future__ import annotations
@@ -37,6 +39,12 @@ from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, 
 from ipens_plugin.formats.label_images import read_label_png
 
 PAPER_CLASSES = {"rice": ("grain", "leaf", "stem"), "wheat": ("panicle", "leaf", "stem")}
+SCENES: Dict[str, Dict] = {
+    "rice": dict(species="rice", frames=48, width=320, height=240),
+    "wheat": dict(species="wheat", frames=48, width=320, height=240),
+    "rice-high": dict(species="rice", frames=60, width=300, height=400, framing="high"),
+}
+"""The benchmark's scenes: trained_scene.scene arguments."""
 
 
 def prompts_for_all_instances(data: Path, classes: Dict[int, str]) -> PromptSet:
@@ -65,23 +73,29 @@ def prompts_for_all_instances(data: Path, classes: Dict[int, str]) -> PromptSet:
 def scores_3d(
     pipeline: IPENSPipeline, data: Path, refinement: Optional[DepthRefinement] = DepthRefinement.in_cm(per_cm=1.0)
 ) -> Dict[str, Dict[str, float]]:
-    """Per-class scores of the export (default: `ns-export ipens-instances`'s default depth refinement; None: off)."""
+    """Per-class scores of the export (default: `ns-export ipens-instances`'s default depth refinement; None: off),
+    with `n_empty`: the class's prompted targets exported with no points."""
     truth_points, truth_instance, classes, _, _ = load_truth(data)
     exported = collect_instance_points(pipeline.views, pipeline.model.mask_grid, stride=2, refinement=refinement)
     truth_at_points = transfer_labels(exported.points, truth_points, truth_instance, tol=0.5)
     ids = sorted(set(pipeline.model.mask_grid.target_ids))
-    return class_scores(instance_scores(exported.instance, truth_at_points, ids), classes)
+    per_class = class_scores(instance_scores(exported.instance, truth_at_points, ids), classes)
+    for cls, scores in per_class.items():
+        scores["n_empty"] = sum(1 for i in ids if classes.get(i) == cls and not (exported.instance == i).any())
+    return per_class
 
 
 def print_scores(title: str, per_class: Dict[str, Dict[str, float]], targets: Dict[str, float]) -> None:
     print(f"  {title}")
-    print(f"    {'class':8s} {'n':>4s} {'IoU':>6s} {'P':>6s} {'R':>6s} {'F1':>6s} {'mIoU':>6s}  target")
+    print(f"    {'class':8s} {'n':>4s} {'empty':>5s} {'IoU':>6s} {'P':>6s} {'R':>6s} {'F1':>6s} {'mIoU':>6s}  target")
     for cls, s in per_class.items():
         goal = targets.get(cls)
         mark = "" if goal is None else f"IoU >= {goal:.2f} {'met' if s['iou'] >= goal else 'MISSED'}"
+        if goal is not None:
+            mark += f", none empty {'met' if s['n_empty'] == 0 else 'MISSED'}"
         print(
-            f"    {cls:8s} {int(s['n_instances']):4d} {s['iou']:6.3f} {s['precision']:6.3f} {s['recall']:6.3f} "
-            f"{s['f1']:6.3f} {s['miou']:6.3f}  {mark}"
+            f"    {cls:8s} {int(s['n_instances']):4d} {int(s['n_empty']):5d} {s['iou']:6.3f} {s['precision']:6.3f} "
+            f"{s['recall']:6.3f} {s['f1']:6.3f} {s['miou']:6.3f}  {mark}"
         )
 
 
@@ -131,17 +145,18 @@ def print_timings(pipeline: IPENSPipeline, everything: PromptSet) -> None:
           f"(target <= 2)")
 
 
-def run_species(
-    species: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool, refine_min_gain: float
+def run_scene(
+    name: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool, refine_min_gain: float
 ) -> None:
-    size = dict(width=320, height=240)
-    pipeline, data = trained_pipeline(species, steps=steps, frames=48, **size)
+    scene_args = dict(SCENES[name])
+    species = scene_args.pop("species")
+    pipeline, data = trained_pipeline(species, steps=steps, **scene_args)
     _, _, classes, _, _ = load_truth(data)
-    print(f"\n{species}: {data.name}")
+    print(f"\n{name}: {data.name}")
     if not only_weightfree:
         run_ground_truth_masks(pipeline, data, classes, skip_timing, refine_min_gain)
     if not skip_weightfree:
-        run_weightfree(pipeline, data, species, size)
+        run_weightfree(pipeline, data, species, {"width": scene_args["width"], "height": scene_args["height"]})
 
 
 def run_ground_truth_masks(
@@ -184,7 +199,7 @@ def run_weightfree(pipeline: IPENSPipeline, data: Path, species: str, size: Dict
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--species", nargs="+", default=["rice", "wheat"])
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--skip-weightfree", action="store_true")
     group.add_argument("--only-weightfree", action="store_true", help="skip the ground-truth-mask rows and the timings")
@@ -192,8 +207,8 @@ def main() -> None:
     parser.add_argument("--refine-min-gain", type=float, default=0.0,
                         help="also score the ground-truth-mask export refined with this min_gain (0: no extra row)")
     args = parser.parse_args()
-    for species in args.species:
-        run_species(species, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree, args.refine_min_gain)
+    for name in args.scenes:
+        run_scene(name, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree, args.refine_min_gain)
 
 
 if __name__ == "__main__":

@@ -41,14 +41,14 @@ class IPENSExporter:
                                 self.overwrite)
 
 
+
 @dataclass
 class ExportInstances(IPENSExporter):
     """Per-instance coloured point clouds: instances.ply, instances/<id>_<label>.ply, instances.json."""
 
     def main(self) -> None:
         instances = self.export()
-        counted = int((instances.instance > 0).sum())
-        CONSOLE.print(f"[bold]IPENS[/bold]: {len(instances.points)} points ({counted} in targets) -> {self.output_dir}")
+        CONSOLE.print(f"[bold]IPENS[/bold]: {instances.summary()} -> {self.output_dir}")
 
 
 @dataclass
@@ -59,7 +59,7 @@ class ExportTraits(IPENSExporter):
     """Voxel edge of trait pre-processing in cm (default: per organ, see docs/traits.md)."""
 
     def main(self) -> None:
-        self.export()
+        instances = self.export()
         output = self.output_dir / "traits.csv"
         rows = write_trait_table(self.output_dir / "instances.ply", output, voxel_cm=self.voxel_cm)
-        CONSOLE.print(f"[bold]IPENS[/bold]: {len(rows)} organs -> {output}")
+        CONSOLE.print(f"[bold]IPENS[/bold]: {instances.summary()}; {len(rows)} organs -> {output}")

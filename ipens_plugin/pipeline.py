@@ -11,20 +11,22 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Literal, Optional, Type
+from typing import Any, Callable, Dict, List, Literal, Optional, Tuple, Type
 
+import numpy as np
 import torch
 import tyro
-from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils.math import intersect_aabb
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 from torch.cuda.amp.grad_scaler import GradScaler
+from tqdm import tqdm
 
 from ipens_plugin.datamanager import IPENSDataManagerConfig
 from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.formats.prompts import PromptSet, load_prompts
+from ipens_plugin.geometry.boxes import box_holding_targets
 from ipens_plugin.geometry.frames import dataset_to_training_points
 from ipens_plugin.legacy_config import upgrade_pipeline_state
 from ipens_plugin.lifting.lift import LiftingConfig, RayChunk, VoteAccumulator, lift_sgd
@@ -36,6 +38,7 @@ from ipens_plugin.segmenters.mask_cache import MaskCache, mask_cache_key_parts
 from ipens_plugin.segmenters.residual import ResidualConfig
 from ipens_plugin.segmenters.sam2 import SAM2Options
 from ipens_plugin.segmenters.weightfree.growth import WeightFreeConfig
+from ipens_plugin.surface.box_depth import in_box_median_points
 from ipens_plugin.surface.views import FieldViews
 
 ProgressFn = Callable[[str, float], None]
@@ -62,7 +65,8 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     mask_cache_dir: Optional[Path] = None
     """Where per-frame masks are cached; default DATA/.ipens_cache/masks."""
     rear_frame_check: bool = True
-    """At the start of training, find the rear frames (SSIM, paper Algorithm 2) and say which lack prompts."""
+    """Before training (with the other input checks, docs/checks.md), find the rear frames (SSIM, paper
+    Algorithm 2) and say which lack prompts."""
     viewer_panel: tyro.conf.Suppress[Optional[Callable[["IPENSPipeline"], Any]]] = None
     """Builds the viewer's IPENS panel for this pipeline (set by the method presets; the pipeline never
     imports the viewer). nerfstudio's viewer finds the panel as the pipeline's `viewer_panel` attribute."""
@@ -124,28 +128,6 @@ class IPENSPipeline(VanillaPipeline):
         self.datamanager.record_train_errors(outputs["rgb"])
         return outputs, losses, metrics
 
-    def get_training_callbacks(self, attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
-        callbacks = super().get_training_callbacks(attributes)
-        if self.config.rear_frame_check and self.prompts is not None:
-            callbacks.append(
-                TrainingCallback(
-                    where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
-                    func=self._report_rear_frames,
-                    iters=(0,),
-                )
-            )
-        return callbacks
-
-    def _report_rear_frames(self, step: int) -> None:
-        """Tell the user where occluded targets reappear (rear frames) and which of those lack prompts."""
-        from ipens_plugin.prompting.rear_frames import find_rear_frames, rear_frames_without_prompts
-
-        frames = load_dataset_frames(self.data_dir)
-        paths = [frames.image_path(i) for i in range(len(frames))]
-        rear = find_rear_frames(paths, reference=0, sizes_wh=frames.sizes_wh)
-        assert self.prompts is not None
-        CONSOLE.print(f"[bold]IPENS[/bold]: {rear_frames_without_prompts(rear, self.prompts).message(frames.file_paths)}")
-
     def make_segmenter(self) -> Segmenter:
         """The segmenter chosen by `--pipeline.segmenter`."""
         cfg = self.config
@@ -197,6 +179,83 @@ class IPENSPipeline(VanillaPipeline):
         )
         return torch.stack([moved.min(dim=0).values, moved.max(dim=0).values]).float()
 
+    def target_surfaces(self, prompts: PromptSet, limit: Tensor, stride: int = 2,
+                        progress: Optional[ProgressFn] = None) -> List[np.ndarray]:
+        """Per target, training-frame surface points [P, 3] of its masked pixels (every `stride`-th pixel of
+        each training image) and of its positive clicks.
+
+        A pixel's surface point is its ray's median sample inside `limit` (the scene box, so the booth's
+        walls beyond the cameras stay out), where the field makes the ray at least half opaque there.
+        """
+        cameras = self.datamanager.train_dataset.cameras.to(self.device)
+        frames = load_dataset_frames(self.data_dir)
+        clicks: Dict[int, List[Tuple[int, float, float]]] = {}
+        for channel, target in enumerate(prompts.targets, start=1):
+            for prompt in target.prompts:
+                for (x_px, y_px), label in zip(prompt.points_px, prompt.point_labels):
+                    if label == 1:
+                        clicks.setdefault(prompt.frame_index, []).append((channel, float(x_px), float(y_px)))
+        found: List[List[Tensor]] = [[] for _ in prompts.targets]
+        chunk = self.config.lifting.chunk_rays
+        self.model.eval()
+        frame_of_image = self.datamanager.train_frame_indices()
+        for image_index, frame_index in enumerate(tqdm(frame_of_image, desc="lifting: the targets' surfaces")):
+            labels = self.datamanager.camera_labels(image_index).long()
+            height, width = labels.shape
+            sampled = torch.zeros_like(labels, dtype=torch.bool)
+            sampled[::stride, ::stride] = True
+            pixels = torch.nonzero((labels > 0) & sampled)
+            channels = labels[pixels[:, 0], pixels[:, 1]]
+            frame_width, frame_height = frames.sizes_wh[frame_index]
+            for channel, x_px, y_px in clicks.get(frame_index, []):
+                y = min(int(y_px * height / frame_height), height - 1)
+                x = min(int(x_px * width / frame_width), width - 1)
+                pixels = torch.cat([pixels, torch.tensor([[y, x]], device=pixels.device)])
+                channels = torch.cat([channels, torch.tensor([channel], device=channels.device)])
+            if not len(pixels):
+                continue
+            bundle = cameras.generate_rays(camera_indices=image_index, keep_shape=False)
+            flat = pixels[:, 0] * width + pixels[:, 1]
+            for start in range(0, len(flat), chunk):
+                rays = flat[start : start + chunk]
+                positions, weights = self.model.sample_weights(bundle[rays])
+                points, opacity = in_box_median_points(weights, positions, limit)
+                opaque = opacity >= 0.5
+                for channel in torch.unique(channels[start : start + chunk][opaque]).tolist():
+                    found[channel - 1].append(points[opaque][channels[start : start + chunk][opaque] == channel])
+            if progress:
+                progress("finding the targets' surfaces", (image_index + 1) / len(frame_of_image))
+        return [torch.cat(parts).cpu().numpy() if parts else np.zeros((0, 3)) for parts in found]
+
+    def box_holding_targets(self, prompts: PromptSet, progress: Optional[ProgressFn] = None) -> Tuple[Tensor, List[int]]:
+        """The mask grid's box for lifting `prompts`, and how many surface points each target's masks showed.
+
+        The box is `grid_aabb`, grown to hold the surfaces the targets' masks mark (geometry/boxes.py). With
+        `--pipeline.lifting.grid-bounds` the box is the user's: it only says which targets reach outside it."""
+        aabb = self.grid_aabb().to(self.device)
+        limit = self.datamanager.train_dataset.scene_box.aabb.to(self.device).float()
+        surfaces = self.target_surfaces(prompts, limit, progress=progress)
+        fixed = self.config.lifting.grid_bounds is not None
+        cell = ((aabb[1] - aabb[0]) / (self.config.model.mask_grid_resolution - 1)).max().item()
+        grown, outside = box_holding_targets(
+            aabb.cpu().numpy(), surfaces, aabb.cpu().numpy() if fixed else limit.cpu().numpy(), margin=2 * cell
+        )
+        reaching = [
+            f"{target.id} ({target.label}, {100 * fraction:.0f} %)"
+            for target, fraction in zip(prompts.targets, outside)
+            if fraction >= 0.1
+        ]
+        if reaching:
+            action = (
+                "they lose what lies outside --pipeline.lifting.grid-bounds" if fixed
+                else "the mask grid's box grows to hold them"
+            )
+            CONSOLE.print(
+                f"[bold yellow]IPENS[/bold yellow]: the masked surfaces of targets {', '.join(reaching)} lie outside "
+                f"the plant's box; {action}"
+            )
+        return torch.from_numpy(grown).float().to(self.device), [len(points) for points in surfaces]
+
     def ray_chunks(self, aabb: torch.Tensor, progress: Optional[ProgressFn] = None):
         """RayChunks of every training image's rays through the grid's box `aabb`: the field's samples and
         weights with each ray's 2D label (rays that miss the box cannot vote)."""
@@ -204,7 +263,7 @@ class IPENSPipeline(VanillaPipeline):
         chunk = self.config.lifting.chunk_rays
         n_images = len(cameras)
         self.model.eval()
-        for image_index in range(n_images):
+        for image_index in tqdm(range(n_images), desc="lifting: votes of every image's rays"):
             labels = self.datamanager.camera_labels(image_index).reshape(-1).long()
             if (labels < 0).all():
                 continue
@@ -224,7 +283,7 @@ class IPENSPipeline(VanillaPipeline):
                 f"IPENS: the attached masks are of targets {self.datamanager.mask_target_ids}, not of the prompts' "
                 f"{list(prompts.ids)}; segment_and_lift attaches the right ones"
             )
-        aabb = self.grid_aabb().to(self.device)
+        aabb, surface_pixels = self.box_holding_targets(prompts, progress)
         resolution = self.config.model.mask_grid_resolution
         n_targets = len(prompts.targets)
         lifting = self.config.lifting
@@ -237,7 +296,7 @@ class IPENSPipeline(VanillaPipeline):
             for chunk in self.ray_chunks(aabb, progress):
                 accumulator.add(chunk)
             scores = accumulator.scores(lam)
-        self.model.mask_grid.set_scores(scores, aabb, prompts.ids, [t.label for t in prompts.targets])
+        self.model.mask_grid.set_scores(scores, aabb, prompts.ids, [t.label for t in prompts.targets], surface_pixels)
         CONSOLE.print(
             f"[bold]IPENS[/bold]: lifted {n_targets} targets into a {resolution}^3 grid "
             f"({lifting.method}) in {time.perf_counter() - start:.1f} s"

@@ -43,6 +43,19 @@ def test_round_trip_keeps_every_field(tmp_path: Path) -> None:
     assert read_labelled_cloud(out).units == "cm"
 
 
+def test_target_notes_are_written_and_read_back(tmp_path: Path) -> None:
+    points, colours, instance, score = _cloud()
+    instance[instance == 2] = 0  # the grain ends with no points
+    targets = [dict(t) for t in TARGETS]
+    targets[1]["note"] = "no points: lifting gave it no voxel"
+    out = write_instances(tmp_path / "out", points, colours, instance, score, targets, "cm")
+    entries = {t["id"]: t for t in json.loads((out / "instances.json").read_text())["targets"]}
+    assert entries[2]["n_points"] == 0 and entries[2]["note"] == targets[1]["note"]
+    assert "note" not in entries[1] and "note" not in entries[7]
+    for source in (out / "instances.ply", out / "instances"):
+        assert read_labelled_cloud(source).notes_by_id == {2: targets[1]["note"]}
+
+
 def test_header_types_and_json(tmp_path: Path) -> None:
     points, colours, instance, score = _cloud()
     out = write_instances(tmp_path / "out", points, colours, instance, score, TARGETS, "cm")

@@ -49,7 +49,7 @@ class PlyError(ValueError):
 
 
 class LabelledCloud(NamedTuple):
-    """A labelled point cloud in dataset frame and units; unpacks as the 6-tuple of `read_labelled_cloud`."""
+    """A labelled point cloud in dataset frame and units, with what instances.json says of its targets."""
 
     points: np.ndarray
     """[N, 3] float64 positions."""
@@ -62,6 +62,8 @@ class LabelledCloud(NamedTuple):
     labels_by_id: Dict[int, str]
     """Label of each instance id present (or listed in instances.json)."""
     units: str
+    notes_by_id: Dict[int, str]
+    """The instances.json `note` of each target that has one (why it has no or few points)."""
 
 
 def safe_label(label: str) -> str:
@@ -146,7 +148,8 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colours_rgb: np.ndarr
     """Write an instance export (docs/formats.md §4) into `out_dir`, atomically, and return `out_dir`.
 
     points_xyz: [N, 3] dataset frame and units; colors_rgb: [N, 3] uint8 radiance colours (kept
-    in instances.ply); instance: [N] int32, 0 = none; score: [N] float32; targets: [{"id", "label"}].
+    in instances.ply); instance: [N] int32, 0 = none; score: [N] float32; targets: [{"id", "label"}, optionally
+    "note"], the note saying why a target has no or few points.
     Everything is written to a temporary folder beside `out_dir` and renamed into place. An existing
     non-empty `out_dir` is refused unless `overwrite`, in which case it is replaced whole.
     """
@@ -169,6 +172,7 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colours_rgb: np.ndarr
     inst = inst.astype(np.int32)
     ids: List[int] = []
     labels: List[str] = []
+    notes: Dict[int, str] = {int(t["id"]): str(t["note"]) for t in targets if t.get("note")}
     for t in targets:
         tid, label = int(t["id"]), str(t["label"])
         if tid <= 0:
@@ -196,7 +200,8 @@ def write_instances(out_dir: Path, points_xyz: np.ndarray, colours_rgb: np.ndarr
             write_ply_vertices(tmp / "instances" / f"{tid}_{safe_label(label)}.ply",
                                _labelled_fields(points[sel], np.tile(np.array(colour, np.uint8), (k, 1)),
                                                 inst[sel], sc[sel]))
-            entries.append({"id": tid, "label": label, "n_points": k, "color": list(colour)})
+            entries.append({"id": tid, "label": label, "n_points": k, "color": list(colour),
+                            **({"note": notes[tid]} if tid in notes else {})})
         (tmp / "instances.json").write_text(json.dumps({"units": str(units), "targets": entries}, indent=2) + "\n")
     return out_dir
 
@@ -238,14 +243,16 @@ def _fields_to_arrays(path: Path, fields: Dict[str, np.ndarray]
     return points, colours, instance, score
 
 
-def _read_json_meta(path: Path) -> Tuple[Dict[int, str], Optional[str]]:
+def _read_json_meta(path: Path) -> Tuple[Dict[int, str], Optional[str], Dict[int, str]]:
+    """(labels, units, notes) of an instances.json."""
     try:
         meta = json.loads(path.read_text())
         labels = {int(t["id"]): str(t["label"]) for t in meta.get("targets", [])}
+        notes = {int(t["id"]): str(t["note"]) for t in meta.get("targets", []) if t.get("note")}
         units = meta.get("units")
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         raise PlyError(f"{path}: not an instances.json ({err})") from err
-    return labels, (str(units) if units is not None else None)
+    return labels, (str(units) if units is not None else None), notes
 
 
 _PER_INSTANCE_NAME = re.compile(r"^(\d+)_(.+)\.ply$", re.IGNORECASE)
@@ -270,10 +277,11 @@ def read_labelled_cloud(path: Path) -> LabelledCloud:
         raise PlyError(f"{path}: no instance field (looked for {', '.join(INSTANCE_FIELD_NAMES)}, any case)")
     n = len(points)
     labels: Dict[int, str] = {}
+    notes: Dict[int, str] = {}
     units: Optional[str] = None
     for meta in (path.with_suffix(".json"), path.parent / "instances.json"):
         if meta.is_file():
-            labels, units = _read_json_meta(meta)
+            labels, units, notes = _read_json_meta(meta)
             break
     name_match = _PER_INSTANCE_NAME.match(path.name)
     for i in np.unique(instance):
@@ -281,7 +289,7 @@ def read_labelled_cloud(path: Path) -> LabelledCloud:
             own_file = name_match is not None and int(name_match.group(1)) == int(i)
             labels[int(i)] = name_match.group(2) if own_file else UNKNOWN_LABEL
     return LabelledCloud(points, colours if colours is not None else np.full((n, 3), 160, np.uint8), instance,
-                         score if score is not None else np.ones(n, np.float32), labels, units or DEFAULT_UNITS)
+                         score if score is not None else np.ones(n, np.float32), labels, units or DEFAULT_UNITS, notes)
 
 
 def _read_instance_folder(folder: Path) -> LabelledCloud:
@@ -289,10 +297,11 @@ def _read_instance_folder(folder: Path) -> LabelledCloud:
     if not files:
         raise PlyError(f"{folder}: no instances.ply and no <id>_<label>.ply files")
     json_labels: Dict[int, str] = {}
+    notes: Dict[int, str] = {}
     units: Optional[str] = None
     for meta in (folder / "instances.json", folder.parent / "instances.json"):
         if meta.is_file():
-            json_labels, units = _read_json_meta(meta)
+            json_labels, units, notes = _read_json_meta(meta)
             break
     parts_p, parts_c, parts_i, parts_s = [], [], [], []
     labels: Dict[int, str] = {}
@@ -312,4 +321,4 @@ def _read_instance_folder(folder: Path) -> LabelledCloud:
         parts_i.append(np.full(k, tid, np.int32))
         parts_s.append(score if score is not None else np.ones(k, np.float32))
     return LabelledCloud(np.concatenate(parts_p), np.concatenate(parts_c), np.concatenate(parts_i),
-                         np.concatenate(parts_s), labels, units or DEFAULT_UNITS)
+                         np.concatenate(parts_s), labels, units or DEFAULT_UNITS, notes)

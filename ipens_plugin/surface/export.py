@@ -10,13 +10,18 @@ threshold; that score is exported with it. The score at the point, not the ray's
 weight-averaged M(r): a refined point may have left the blur of weights it came from
 (onto the background behind a thin leaf, say), and its label must follow it. One point
 is kept per `dedupe_voxel` cell.
+
+A prompted target that ends with no points, or with far fewer than its masks imply, is
+never silent: the export warns (`SparseTargetWarning`), writes a `note` for it into
+instances.json (docs/formats.md §4) and counts it in its summary line.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import warnings
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -32,6 +37,13 @@ from ipens_plugin.surface.views import FieldViews
 
 DEDUPE_CM = 0.05
 """One exported point per cell of this edge (cm): frames see the same surface many times."""
+FEW_POINTS_FRACTION = 0.1
+"""A target has few points when its points per masked surface pixel fall below this fraction of the median
+target's: organs of any size keep roughly the same ratio, one the lifting or the box lost does not."""
+
+
+class SparseTargetWarning(UserWarning):
+    """A prompted target exported with no points, or with far fewer than its masks imply."""
 
 
 @dataclass
@@ -88,6 +100,17 @@ class InstancePoints:
     """[P] int32 target id, 0 for none."""
     score: np.ndarray
     """[P] float32 mask score of the chosen (or best) target."""
+    target_ids: List[int] = field(default_factory=list)
+    """Every target of the grid, with points or not."""
+    notes: Dict[int, str] = field(default_factory=dict)
+    """Target id -> why it has no or few points (`sparse_target_notes`); only such targets are listed."""
+
+    def summary(self) -> str:
+        """One line for the end of an export: points, targets, and how many came out empty or sparse."""
+        empty = sum(1 for note in self.notes.values() if note.startswith("no points"))
+        line = (f"{len(self.points)} points, {int((self.instance > 0).sum())} of them in {len(self.target_ids)} targets; "
+                f"targets with no points: {empty}, with few points: {len(self.notes) - empty}")
+        return line + (" (see their note in instances.json)" if self.notes else "")
 
 
 def collect_surface_points(
@@ -149,7 +172,42 @@ def collect_instance_points(
         colours=np.concatenate(surface.colours)[keep],
         instance=target_ids[channel.numpy()][keep].astype(np.int32),
         score=best.numpy().astype(np.float32)[keep],
+        target_ids=list(grid.target_ids),
     )
+
+
+def sparse_target_notes(
+    target_ids: Sequence[int],
+    n_points: Sequence[int],
+    surface_pixels: Sequence[int],
+    max_scores: Sequence[float],
+    score_threshold: float = 0.0,
+) -> Dict[int, str]:
+    """Target id -> note, for each target exported with no points or with few (`FEW_POINTS_FRACTION`).
+
+    `n_points` are the exported points per target; `surface_pixels` the opaque masked pixels each target
+    had when it was lifted (`MaskGrid.surface_pixels`, may be empty for older grids); `max_scores` each
+    target's highest grid score. The note says where the target was lost, as far as these tell.
+    """
+    known = len(surface_pixels) == len(target_ids)
+    ratios = [n / s for n, s in zip(n_points, surface_pixels) if s > 0] if known else []
+    typical = float(np.median(ratios)) if ratios else 0.0
+    notes: Dict[int, str] = {}
+    for k, tid in enumerate(target_ids):
+        masked = surface_pixels[k] if known else None
+        if n_points[k] == 0:
+            if masked == 0:
+                why = "its masks mark no surface that the field makes opaque (empty masks, or an organ the field did not reconstruct)"
+            elif max_scores[k] <= score_threshold:
+                why = (f"lifting gave it no voxel (highest score {max_scores[k]:.2f}): most views through its voxels "
+                       "say another target or none; a lower lambda for its class keeps more")
+            else:
+                why = "no opaque surface point of the exported frames falls in its voxels"
+            notes[int(tid)] = f"no points: {why}"
+        elif masked and typical > 0 and n_points[k] / masked < FEW_POINTS_FRACTION * typical:
+            notes[int(tid)] = (f"few points: {n_points[k]} for {masked} masked surface pixels, where the median "
+                               f"target has {typical:.2f} points per pixel")
+    return notes
 
 
 def export_instances(
@@ -169,7 +227,15 @@ def export_instances(
         dedupe_voxel=DEDUPE_CM * per_cm,
         refinement=settings.refinement(per_cm),
     )
-    targets = [{"id": i, "label": label} for i, label in zip(grid.target_ids, grid.labels)]
+    n_points = [int((instances.instance == tid).sum()) for tid in grid.target_ids]
+    max_scores = grid.scores.float().amax(dim=(1, 2, 3)).cpu().tolist()
+    instances.notes = sparse_target_notes(grid.target_ids, n_points, grid.surface_pixels, max_scores,
+                                          settings.score_threshold)
+    for tid, label in zip(grid.target_ids, grid.labels):
+        if tid in instances.notes:
+            warnings.warn(f"export: target {tid} ({label}): {instances.notes[tid]}", SparseTargetWarning, stacklevel=2)
+    targets = [{"id": i, "label": label, **({"note": instances.notes[i]} if i in instances.notes else {})}
+               for i, label in zip(grid.target_ids, grid.labels)]
     write_instances(out_dir, instances.points, instances.colours, instances.instance, instances.score, targets,
                     views.frames.units, overwrite=overwrite)
     return instances

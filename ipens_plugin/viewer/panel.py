@@ -442,7 +442,7 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
             instances = export_instances(self._pipeline.views, grid, ExportSettings(), out, overwrite=overwrite)
         self._show_progress("Export: traits", 0.8)
         write_trait_table(out / "instances.ply", out / "traits.csv", overwrite=True, progress=False)
-        self._say(f"Export done: {len(instances.points)} points, instances and traits.csv in {out}")
+        self._say(f"Export done: {instances.summary()}; instances and traits.csv in {out}")
 
     # --- what the panel shows ------------------------------------------------------------
 
