@@ -7,7 +7,13 @@ jitter of sigma = 1 mm on every coordinate, and 20 % of the points dropped on on
 the points on one half, split by a random horizontal plane through the centroid), then the time
 for one plant of 40 grains, 6 leaves and 3 stems.
 
-    .venv/bin/python benchmarks/bench_traits.py [--n-leaves 32] [--n-grains 30] [--n-spikes 8]
+Then realistic leaves (issue 17), one degradation per case on `--n-realistic` leaves each: cross-sections
+curled into a U (180 deg) or rolled (300 deg, with 180 deg of extra twist), folded at the midrib (a 120 deg
+V), one-sided sampling (one half of the blade at a quarter of the density), holes of 10-30 % of the
+surface (discs of 0.6 x the width, centred within 0.2 x the width of the midrib), density varying 5x along the blade, 2 mm noise, and 5 % outliers from the neighbouring stem.
+Truth: the leaf's midrib length, its flat (developed) width and the one-sided area of the deformed mesh.
+
+    .venv/bin/python benchmarks/bench_traits.py [--n-leaves 32] [--n-grains 30] [--n-spikes 8] [--n-realistic 12]
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import time
 from typing import Dict, List, Tuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ipens_plugin.evaluation.metrics import trait_errors
 from ipens_plugin.synth import organs as og
@@ -103,15 +110,118 @@ def report(pairs: Dict[str, Tuple[list, list]], label: str) -> Dict[str, Dict[st
     return out
 
 
-def plant_time(rng: np.random.Generator) -> float:
+ACROSS_SAMPLES = 21
+"""Vertices across a realistic leaf's blade (a curled cross-section needs more than the synth leaf's 5)."""
+REALISTIC_CASES = ("U-shaped cross-section", "rolled + twisted", "folded (V)", "one-sided sampling",
+                   "holes 10-30 %", "density 5x along", "2 mm noise", "5 % stem outliers")
+REALISTIC_TARGET = 0.05
+"""Median |relative error| of area, length and width on every case, and no leaf without values."""
+
+
+def shaped_leaf(rng: np.random.Generator, species: str, case: str) -> Tuple[og.OrganMesh, np.ndarray]:
+    """A synth leaf rebuilt with a curled, rolled or folded cross-section: (organ, [V] across parameter u in [-1, 1]).
+
+    Each cross-section keeps its arc length (the flat width), so `width` and `length` stay the synth leaf's and
+    `area` is the deformed mesh's.
+    """
+    base = og.make_leaf(rng, species)
+    rows = base.vertices.reshape(-1, 5, 3)
+    mid = rows[:, 2]
+    across = rows[:, 4] - rows[:, 0]
+    half = 0.5 * np.linalg.norm(across, axis=1)
+    across = across / np.maximum(2.0 * half, 1e-12)[:, None]
+    tangent = np.gradient(mid, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    t = np.linspace(0.0, 1.0, len(mid))
+    if case == "rolled + twisted":  # extra twist of the blade about its midrib
+        tau = np.pi * t
+        across = np.cos(tau)[:, None] * across + np.sin(tau)[:, None] * np.cross(tangent, across)
+    normal = np.cross(tangent, across)
+    u = np.linspace(-1.0, 1.0, ACROSS_SAMPLES)
+    if case in ("U-shaped cross-section", "rolled + twisted"):
+        theta = np.radians(180.0 if case.startswith("U") else 300.0)
+        a = 0.5 * theta * u  # half the arc per unit u; the arc of u in [-1, 1] is 2 * half long
+        x, y = np.sin(a) / (0.5 * theta), (1.0 - np.cos(a)) / (0.5 * theta)
+    elif case == "folded (V)":
+        phi = np.radians(30.0)  # each half rises 30 deg: a 120 deg V
+        x, y = u * np.cos(phi), np.abs(u) * np.sin(phi)
+    else:
+        x, y = u, np.zeros_like(u)
+    verts = (mid[:, None] + half[:, None, None] * (x[None, :, None] * across[:, None] + y[None, :, None] * normal[:, None]))
+    n_rows, nu = len(mid), ACROSS_SAMPLES
+    i = np.arange(n_rows - 1)[:, None] * nu
+    j = np.arange(nu - 1)[None, :]
+    a_, b_, c_, d_ = i + j, i + j + 1, i + nu + j, i + nu + j + 1
+    faces = np.concatenate([np.stack([a_, b_, d_], -1).reshape(-1, 3), np.stack([a_, d_, c_], -1).reshape(-1, 3)])
+    verts = verts.reshape(-1, 3)
+    traits = dict(base.traits, area=og.mesh_area(verts, faces))
+    return og.OrganMesh("leaf", verts, faces.astype(np.int64), traits, axis=base.axis), np.tile(u, n_rows)
+
+
+def realistic_sample(organ: og.OrganMesh, u: np.ndarray, case: str, rng: np.random.Generator) -> np.ndarray:
+    """Surface samples of `organ` with the case's sampling defect (see the module docstring)."""
+    n = int(round(og.mesh_area(organ.vertices, organ.faces) * DENSITY))
+    pts, _, src = og.sample_surface([organ.vertices], [organ.faces], [1], rng, n_points=n, min_points=60)
+    face_u = u[organ.faces].mean(axis=1)[src[:, 1]]
+    s = np.linalg.norm(np.diff(organ.axis, axis=0), axis=1)
+    _, foot = cKDTree(organ.axis).query(pts)
+    t = (np.concatenate([[0.0], np.cumsum(s)]) / s.sum())[foot]
+    if case == "one-sided sampling":
+        pts = pts[(face_u > 0) | (rng.random(len(pts)) < 0.25)]
+    elif case == "holes 10-30 %":
+        goal = rng.uniform(0.1, 0.3)
+        keep = np.ones(len(pts), dtype=bool)
+        inner = np.flatnonzero(np.abs(face_u) < 0.4)
+        while (~keep).mean() < goal:  # discs inside the blade (a hole, not a notch) until the goal is reached
+            centre = pts[rng.choice(inner)]
+            keep &= np.linalg.norm(pts - centre, axis=1) > 0.3 * organ.traits["width"]
+        pts = pts[keep]
+    elif case == "density 5x along":
+        pts = pts[rng.random(len(pts)) < (0.2 + 0.8 * t if rng.random() < 0.5 else 1.0 - 0.8 * t)]
+    elif case == "2 mm noise":
+        pts = pts + rng.normal(scale=0.2, size=pts.shape)
+    elif case == "5 % stem outliers":
+        stem = og.make_stem(rng, "rice", base=organ.axis[0] - [0.0, 0.0, 5.0], length=15.0)
+        near, _ = og.sample_surface([stem.vertices], [stem.faces], [2], rng, n_points=20000)[:2]
+        d, _ = cKDTree(pts).query(near)
+        pts = np.concatenate([pts, near[np.argsort(d)[:int(0.05 * len(pts))]]])
+    return pts
+
+
+def realistic(args: argparse.Namespace, rng: np.random.Generator) -> bool:
+    print(f"\nrealistic leaves ({args.n_realistic} per case, {DENSITY:.0f} pts/cm^2): median |rel err| "
+          f"(max), leaves without values; target <= {REALISTIC_TARGET:.0%} and none missing")
+    print(f"  {'case':24s} {'area':>16s} {'length':>16s} {'width':>16s} {'missing':>7s}  methods")
+    all_met = True
+    for case in args.cases:
+        errors = {t: [] for t in ("area", "length", "width")}
+        missing, methods = 0, set()
+        for k in range(args.n_realistic):
+            organ, u = shaped_leaf(rng, "rice" if k % 2 == 0 else "wheat", case)
+            row = compute_traits(realistic_sample(organ, u, case, rng), "leaf", "cm")
+            missing += any(row.get(t) is None for t in errors)
+            methods.add(str(row.get("method")))
+            for t in errors:
+                if row.get(t) is not None:
+                    errors[t].append(abs(float(row[t]) / organ.traits[t] - 1.0))
+        meds = {t: float(np.median(e)) if e else np.nan for t, e in errors.items()}
+        met = missing == 0 and all(m <= REALISTIC_TARGET for m in meds.values())
+        all_met &= met
+        print(f"  {case:24s} " + " ".join(f"{meds[t]:7.1%} ({max(errors[t], default=np.nan):5.0%})" for t in errors)
+              + f" {missing:7d}  {','.join(sorted(methods))}  {'met' if met else 'MISSED'}")
+    return all_met
+
+
+def plant_time(rng: np.random.Generator) -> Tuple[float, float]:
+    """(wall, CPU) seconds of the trait rows of one plant; CPU time is what an unloaded machine would take."""
     organs = ([og.make_grain(rng, axis=rng.normal(size=3)) for _ in range(40)]
               + [og.make_leaf(rng, "rice") for _ in range(6)] + [og.make_stem(rng, "rice") for _ in range(3)])
     clouds = [(sample(o, rng), o.label) for o in organs]
     compute_traits(clouds[0][0], "grain", "cm")  # imports (Open3D) outside the timing
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     for pts, label in clouds:
         compute_traits(pts, label, "cm")
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - start_cpu
 
 
 def main() -> None:
@@ -120,9 +230,15 @@ def main() -> None:
     parser.add_argument("--n-grains", type=int, default=30)
     parser.add_argument("--n-spikes", type=int, default=8)
     parser.add_argument("--n-stems", type=int, default=6)
+    parser.add_argument("--n-realistic", type=int, default=12, help="leaves per realistic case")
+    parser.add_argument("--only-realistic", action="store_true", help="skip the clean and noisy passes")
+    parser.add_argument("--cases", nargs="+", default=list(REALISTIC_CASES), choices=REALISTIC_CASES)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
+    if args.only_realistic:
+        realistic(args, np.random.default_rng(args.seed + 4))
+        return
     organs = build_organs(args, rng)
     t0 = time.perf_counter()
     clean = report(run(organs, np.random.default_rng(args.seed + 1), noisy=False),
@@ -135,8 +251,9 @@ def main() -> None:
         if name in noisy:
             print(f"  {name:30s} median {clean[name]['median']:7.2%} -> {noisy[name]['median']:7.2%}   "
                   f"R2 {clean[name]['r2']:.3f} -> {noisy[name]['r2']:.3f}")
-    seconds = plant_time(np.random.default_rng(args.seed + 3))
-    print(f"\nplant of 40 grains, 6 leaves, 3 stems: {seconds:.1f} s (target <= 15 s on 2 cores): "
+    realistic(args, np.random.default_rng(args.seed + 4))
+    seconds, cpu = plant_time(np.random.default_rng(args.seed + 3))
+    print(f"\nplant of 40 grains, 6 leaves, 3 stems: {seconds:.1f} s wall, {cpu:.1f} s CPU (target <= 15 s on 2 cores): "
           f"{'met' if seconds <= 15 else 'MISSED'}")
 
 

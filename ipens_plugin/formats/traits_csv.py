@@ -14,10 +14,11 @@ from typing import Dict, Iterable, List
 from ipens_plugin.formats.atomic import atomic_write_text
 
 REQUIRED_COLUMNS = ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
-EXTRA_COLUMNS = ["area_hull", "area_repaired", "area_subdivided", "area_mesh", "width_mesh", "volume_alpha",
+EXTRA_COLUMNS = ["confidence", "method", "area_hull", "area_repaired", "area_subdivided", "area_mesh", "width_mesh", "volume_alpha",
                  "volume_ellipsoid", "noise_sigma", "volume_voxels", "volume_hull", "length_walk", "width_max_raw",
                  "arap_energy", "alpha", "voxel_size", "n_points_used", "note"]
 COLUMNS = REQUIRED_COLUMNS + EXTRA_COLUMNS
+TEXT_COLUMNS = ("label", "units", "method", "note")
 
 
 def _fmt(value: object) -> str:
@@ -54,7 +55,7 @@ def read_traits_csv(path) -> List[Dict[str, object]]:
         for r in reader:
             out: Dict[str, object] = {}
             for k, v in r.items():
-                if k in ("label", "units", "note"):
+                if k in TEXT_COLUMNS:
                     out[k] = v
                 elif k == "id":
                     out[k] = int(v)

@@ -18,7 +18,9 @@ of the section profile after a 3-section running median (one noisy section does 
 
 Noise-robust width and area (`dense_chart`, `robust_section_widths`): every input point is mapped
 into the flattening, and slabs across the leaf give a width from the points' variance less the
-noise variance, and an area from those widths and the points' counts.
+noise variance (the slab's two halves weighted equally, so one-sided sampling does not narrow it),
+and an area from those widths and the points' counts. `midrib_chart` follows a curled section's
+arc, so a U-shaped or rolled blade starts ARAP unrolled.
 """
 
 from __future__ import annotations
@@ -38,8 +40,41 @@ from ipens_plugin.traits.meshing import check_manifold
 from ipens_plugin.traits.volume import TraitError
 
 
+def _arc_coordinate(x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, bool]:
+    """Across coordinate of one cross-section's points (x along its main direction, y across, midrib at 0).
+
+    A curled or rolled blade's section is close to a circular arc: where the algebraic (Kasa) circle fit
+    has a radius under CURL_RADIUS_SPREADS x the section's spread and leaves under CURL_FIT_GAIN of the
+    scatter about the straight section (a flat or noisy section fits no better than its line, and a
+    collinear one fits any circle through it), the coordinate is the arc length from
+    the midrib's foot around that circle, which unrolls a U or a roll that a projection would fold onto
+    itself; otherwise it is x. Returns (coordinate, curled).
+    """
+    spread = float(np.sqrt(np.mean(x * x + y * y)))
+    if len(x) >= 5 and spread > 0:
+        design = np.stack([2.0 * x, 2.0 * y, np.ones_like(x)], axis=1)
+        (a, b, c), *_ = np.linalg.lstsq(design, x * x + y * y, rcond=None)
+        radius = float(np.sqrt(max(c + a * a + b * b, 0.0)))
+        residual = float(np.sqrt(np.mean((np.hypot(x - a, y - b) - radius) ** 2)))
+        if 0 < radius < CURL_RADIUS_SPREADS * spread and residual < CURL_FIT_GAIN * float(np.std(y)):
+            angle = np.arctan2(y - b, x - a) - np.arctan2(-b, -a)
+            angle = (angle + np.pi) % (2.0 * np.pi) - np.pi
+            return radius * angle, True
+    return x, False
+
+
+CURL_RADIUS_SPREADS = 1.5
+"""A section is read as an arc when its fitted circle's radius is under 1.5 x the section's RMS spread (a flat
+or gently bent blade fits a far larger circle; a U-shaped one fits a radius of about its spread)."""
+CURL_FIT_GAIN = 0.5
+
+
 def midrib_chart(points: np.ndarray, line: Centerline, bin_width: float) -> np.ndarray:
-    """[N, 2] chart (arc length, signed across-offset) of the leaf points around its midrib."""
+    """[N, 2] chart (arc length, signed across-offset) of the leaf points around its midrib.
+
+    The across-offset follows a curled section's arc (`_arc_coordinate`), so U-shaped and rolled blades
+    unroll in the chart as flat ones do.
+    """
     s = line.s
     offset = points - line.foot
     # remove the along-midrib component
@@ -63,7 +98,13 @@ def midrib_chart(points: np.ndarray, line: Centerline, bin_width: float) -> np.n
     for k in range(1, n_bins):  # consistent sign along the leaf
         if across[k] @ across[k - 1] < 0:
             across[k] = -across[k]
-    v = np.einsum("ij,ij->i", offset, across[b])
+    x = np.einsum("ij,ij->i", offset, across[b])
+    # the second section axis completes a right-handed frame with the tangent, so arcs turn the same way
+    y = np.einsum("ij,ij->i", offset, np.cross(line.tangent, across[b]))
+    v = x.copy()
+    for k in np.unique(b):
+        sel = b == k
+        v[sel], _ = _arc_coordinate(x[sel], y[sel])
     return np.stack([s - lo, v], axis=1)
 
 
@@ -232,6 +273,39 @@ def dense_chart(vertices: np.ndarray, uv: np.ndarray, dense: np.ndarray, k: int 
     return uv[near] + np.einsum("mi,mij->mj", off, jac[near])
 
 
+def _balanced_variance(b: np.ndarray, bins: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Per-slab variance of `b` with the slab's two halves weighted equally.
+
+    A camera that sees one half of a blade better samples it more densely, and the plain variance of a
+    strip sampled four times more on one side reads it ~13 % narrower. Equal total weight for the points
+    left and right of the slab's middle undoes such a step at the midrib; the middle is the midpoint of
+    the second-lowest and second-highest points (one stray point does not move it, and the density on
+    either side does not either, unlike the mean or a balance point, which both drift to the dense side).
+    A uniformly sampled strip keeps nearly equal weights.
+    """
+    n = len(counts)
+    order = np.lexsort((b, bins))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    has = counts > 0
+    inner = np.where(counts >= 4, 1, 0).astype(np.int64)
+    lo = np.zeros(n)
+    hi = np.zeros(n)
+    lo[has] = b[order[starts[has] + inner[has]]]
+    hi[has] = b[order[starts[has] + counts[has].astype(np.int64) - 1 - inner[has]]]
+    middle = 0.5 * (lo + hi)
+    left = b < middle[bins]
+    n_left = np.bincount(bins[left], minlength=n).astype(np.float64)
+    n_right = counts - n_left
+    with np.errstate(invalid="ignore", divide="ignore"):
+        one_sided = (n_left == 0) | (n_right == 0)
+        w_left = np.where(one_sided, 1.0 / counts, 0.5 / n_left)
+        w_right = np.where(one_sided, 1.0 / counts, 0.5 / n_right)
+        weights = np.where(left, w_left[bins], w_right[bins])
+        mean = np.bincount(bins, weights=weights * b, minlength=n)
+        var = np.bincount(bins, weights=weights * b * b, minlength=n) - mean ** 2
+    return np.nan_to_num(var)
+
+
 def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.0, n_sections: int = 50,
                           min_points: int = 20, reliable_fraction: float = 0.5) -> Tuple[np.ndarray, np.ndarray, float]:
     """(widths [n], areas [n], section step) of a flat sheet from the spread of its points, corrected for noise.
@@ -256,10 +330,7 @@ def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.
     step = (hi - lo) / n_sections
     bins = np.minimum(((a - lo) / max(step, 1e-12)).astype(np.int64), n_sections - 1)
     counts = np.bincount(bins, minlength=n_sections).astype(np.float64)
-    sums = np.bincount(bins, weights=b, minlength=n_sections)
-    sq = np.bincount(bins, weights=b * b, minlength=n_sections)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        var = sq / counts - (sums / counts) ** 2
+    var = _balanced_variance(b, bins, counts)
     widths = np.where(counts >= min_points, np.sqrt(12.0 * np.clip(np.nan_to_num(var) - sigma ** 2, 0.0, None)), 0.0)
     areas = widths * step
     good = np.flatnonzero((widths > 0) & (widths >= reliable_fraction * widths.max()))

@@ -132,5 +132,7 @@ def loop_subdivide(vertices: np.ndarray, faces: np.ndarray, levels: int = 1) -> 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
                                      o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
     mesh.remove_unreferenced_vertices()
-    out = mesh.subdivide_loop(number_of_iterations=levels)
+    # a sheet's alpha shape can pinch at a vertex; Open3D then warns once per edge, and the areas stay right
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        out = mesh.subdivide_loop(number_of_iterations=levels)
     return np.asarray(out.vertices), np.asarray(out.triangles)

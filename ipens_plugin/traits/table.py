@@ -10,13 +10,13 @@ Rules (label, case-insensitive; a few synonyms accepted):
   projection (`preprocess.project_to_local_quadrics`); `volume_alpha` is the solid without it.
 - grain, panicle extras: `volume_voxels` (paper), `volume_hull` (convex hull) and the surface's
   `area_hull`/`area_repaired`/`area`.
-- leaf (blade): `area`, `length`, `width`, with `area_hull`, `area_repaired`, `area_subdivided`
-  (the paper's three area stages), `length_walk` (paper's greedy walk), `width_max_raw` (paper's
-  plain maximum) and `arap_energy`. `width` and `area` come from the full-density points mapped into
-  the ARAP flattening, slab by slab (`leaf.robust_section_widths`): width from the points' spread
-  across the slab corrected by the estimated noise (`noise_sigma`, `shape.estimate_noise`), area
-  from the widths and point counts. The mesh-rim estimates they replace are kept as `width_mesh`
-  and `area_mesh` (`area_subdivided` + the rim correction of RIM_INSET_VOXELS).
+- leaf (blade): `length` (the midrib centreline), `area` and `width` by the first method of
+  `leaf_surface` that handles the leaf (`method`: the paper's chart mesh and ARAP flattening, the
+  midrib chart alone, or Open3D ball pivoting; a fallback says why in `note`), with their
+  `confidence`, the paper's three area stages `area_hull`, `area_repaired`, `area_subdivided`,
+  `length_walk` (paper's greedy walk), `width_max_raw` (paper's plain maximum), `arap_energy`, and
+  the mesh-rim estimates `width_mesh`, `area_mesh`. The leaf's points are first moved onto local
+  quadrics over a patch that grows with the noise (`leaf_surface.smooth_sheet`).
 - stem (culm, tiller): `length`, with `length_walk`.
 - anything else: the generic figures `volume`, `area` (closed surface) and `length` (axis).
 Every figure that cannot be computed is left empty and the `note` column says why.
@@ -25,23 +25,21 @@ Every figure that cannot be computed is left empty and the `note` column says wh
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from ipens_plugin.formats.instances import read_labelled_cloud
 from ipens_plugin.formats.traits_csv import write_traits_csv
-from ipens_plugin.traits.leaf import arap_flatten, dense_chart, leaf_width, midrib_chart, robust_section_widths
-from ipens_plugin.traits.length import centerline, paper_walk_length
-from ipens_plugin.traits.meshing import boundary_length, loop_subdivide, mesh_area, sheet_alpha_mesh
+from ipens_plugin.traits.leaf_surface import leaf_surface, smooth_sheet
+from ipens_plugin.traits.length import Centerline, centerline, paper_walk_length
+from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
-                                            project_to_local_planes, project_to_local_quadrics, voxel_downsample)
-from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
+                                            project_to_local_quadrics)
+from ipens_plugin.traits.shape import fit_ellipsoid_noisy
 from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
 
 
@@ -51,24 +49,11 @@ _RULES = {"grain": "grain", "grains": "grain", "seed": "grain",
           "stem": "stem", "stems": "stem", "culm": "stem", "tiller": "stem"}
 
 MIN_POINTS = {"grain": 20, "panicle": 20, "leaf": 30, "stem": 15, "other": 20}
-RIM_INSET_VOXELS = 1.0 / 3.0
-"""Mean inset of a down-sampled sheet's outermost points from its true rim, in voxel edges (a rim voxel's
-centroid lies inside the edge; measured on flat and curved strips, 0.33 +- 0.02). `area` adds
-perimeter x inset to the subdivided mesh area (`area_mesh`) and `width_mesh` adds twice the inset."""
 SOLID_MLS_NEIGHBOURS = 40
 """Panicle points are moved onto the quadric fitted to their 40 nearest neighbours (a ~3 mm patch at the 0.5 mm
 voxel) before the alpha solid: the scatter across the surface would otherwise inflate the solid."""
 ELLIPSOID_MAX_MISFIT = 0.1
 """A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree within 10 % RMS, else the alpha solid."""
-WIDTH_SMOOTH_SECTIONS = 5
-"""Running mean over the 50 slab widths before taking the widest: one slab's scatter does not set it, and a
-window of a tenth of the leaf keeps the peak of a tapering blade (a 9-slab median cut it by 2-4 %)."""
-AREA_SLAB_POINTS = 80
-"""Points per slab for the leaf area (10 to 50 slabs): a slab's variance is then good to ~10 %, and 50 slabs of a
-sparse leaf (200 pts/cm^2) left many below the 20-point minimum and cost it 7 %."""
-LEAF_ALPHA_SPACINGS = 2.5
-"""Leaf alpha radius in units of the median point spacing: bridges the sampling gaps, not the rim's notches."""
-
 
 def organ_rule(label: str) -> str:
     """'grain' | 'panicle' | 'leaf' | 'stem' | 'other' for a target label."""
@@ -80,13 +65,14 @@ class _Row:
     values: Dict[str, object]
     notes: List[str]
 
-    def attempt(self, what: str, fn: Callable[[], Dict[str, float]]) -> None:
-        """Run one trait computation; a TraitError leaves its figures empty and adds a note."""
+    def attempt(self, what: str, fn: Callable[[], Dict[str, object]]) -> None:
+        """Run one trait computation; a TraitError leaves its figures empty and adds a note. Strings pass as they are."""
         try:
-            for key, value in fn().items():
-                if value is None or not np.isfinite(value):
+            figures = fn()
+            for key, value in figures.items():
+                if not isinstance(value, str) and (value is None or not np.isfinite(value)):
                     raise TraitError(f"{key} is not finite")
-                self.values[key] = float(value)
+            self.values.update({k: v if isinstance(v, str) else float(v) for k, v in figures.items()})
         except TraitError as err:
             self.notes.append(f"{what}: {err}")
         except (ValueError, np.linalg.LinAlgError, RuntimeError, MemoryError) as err:
@@ -128,34 +114,22 @@ def _solid_area(points: np.ndarray, keep: Dict[str, object]) -> Dict[str, float]
     return {"area_hull": area_hull, "area_repaired": area_hull, "area": mesh_area(sub_v, sub_f)}
 
 
-def _leaf(points: np.ndarray, spacing: float, voxel: float, dense: np.ndarray) -> Dict[str, float]:
-    line = centerline(points, spacing)
-    chart = midrib_chart(points, line, bin_width=max(3.0 * spacing, line.length / 100.0))
-    faces_alpha, faces_rep = sheet_alpha_mesh(points, chart, alpha=LEAF_ALPHA_SPACINGS * spacing)
-    out = {"area_hull": mesh_area(points, faces_alpha), "area_repaired": mesh_area(points, faces_rep)}
-    sub_v, sub_f = loop_subdivide(points, faces_rep, 1)
-    out["area_subdivided"] = mesh_area(sub_v, sub_f)
-    rim = RIM_INSET_VOXELS * voxel
-    out["area_mesh"] = out["area_subdivided"] + boundary_length(points, faces_rep) * rim
-    arap = arap_flatten(points, faces_rep, chart)
-    width_mesh, out["width_max_raw"] = leaf_width(arap.uv, faces_rep)
-    out["width_mesh"] = width_mesh + 2.0 * rim
-    used = np.unique(faces_rep.reshape(-1))
-    # noise from every finite point (the median ignores floaters), then drop the floaters, keeping the
-    # points the noise carried off the sheet (a tight cut would truncate the scatter it corrects for)
-    out["noise_sigma"] = estimate_noise(dense)
-    near, _ = cKDTree(points).query(dense, k=1)
-    dense = dense[near <= max(LEAF_ALPHA_SPACINGS * spacing, 4.0 * out["noise_sigma"])]
-    flat = dense_chart(points, arap.uv, dense)
-    widths, _, _ = robust_section_widths(flat, arap.uv[used], out["noise_sigma"])
-    # the area sums every slab, so it takes slabs of ~AREA_SLAB_POINTS points; the width keeps 50 slabs
-    n_area = int(np.clip(len(flat) // AREA_SLAB_POINTS, 10, 50))
-    _, areas, _ = robust_section_widths(flat, arap.uv[used], out["noise_sigma"], n_sections=n_area)
-    if widths.max() <= 0:
-        raise TraitError("degenerate shape (flattened leaf has no width)")
-    out["width"] = float(uniform_filter1d(widths, size=WIDTH_SMOOTH_SECTIONS, mode="nearest").max())
-    out["area"] = float(areas.sum())
-    out["arap_energy"] = arap.energy
+def _midrib(points: np.ndarray, spacing: float, row: _Row) -> Optional[Centerline]:
+    """The leaf's midrib (its `length`), or None with a note: the surface methods then do without it."""
+    try:
+        line = centerline(points, spacing)
+    except TraitError as err:
+        row.notes.append(f"length: {err}")
+        return None
+    row.values["length"] = float(line.length)
+    return line
+
+
+def _leaf(points: np.ndarray, line: Optional[Centerline], spacing: float, voxel: float, dense: np.ndarray,
+          sigma: float, notes: List[str]) -> Dict[str, object]:
+    out, note = leaf_surface(points, line, spacing, voxel, dense, sigma)
+    if note:
+        notes.append(f"leaf surface: {note}")
     return out
 
 
@@ -181,8 +155,17 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
         row.notes.append(unit_note)
     row.values["voxel_size"] = config.voxel_size
     pts = preprocess(raw, config) if len(raw) else raw
+    if len(pts) < MIN_POINTS[rule] <= len(raw) and config.voxel_size > 0:
+        # an organ a few voxels across (a tomato leaflet at the rice-leaf voxel): keep every point instead
+        row.notes.append(f"voxel edge {config.voxel_size:.3g} leaves {len(pts)} points: kept every point")
+        config = replace(config, voxel_size=0.0)
+        row.values["voxel_size"] = 0.0
+        pts = preprocess(raw, config)
+    sigma = 0.0
     if rule == "leaf" and len(pts) >= MIN_POINTS[rule]:
-        pts = voxel_downsample(project_to_local_planes(pts), config.voxel_size)
+        pts, sigma, edge = smooth_sheet(pts, raw, config.voxel_size)
+        config = replace(config, voxel_size=edge)
+        row.values["voxel_size"] = edge
     row.values["n_points_used"] = int(len(pts))
     if len(pts) < MIN_POINTS[rule]:
         row.notes.append(f"too few points after pre-processing ({len(pts)} < {MIN_POINTS[rule]})")
@@ -196,9 +179,9 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
         row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw))
         row.attempt("area", lambda: _solid_area(pts, keep))
     elif rule == "leaf":
-        row.attempt("length", lambda: _length(pts, spacing))
+        line = _midrib(pts, spacing, row)
         row.attempt("length_walk", lambda: _walk(pts))
-        row.attempt("leaf surface", lambda: _leaf(pts, spacing, config.voxel_size, raw))
+        row.attempt("leaf surface", lambda: _leaf(pts, line, spacing, config.voxel_size, raw, sigma, row.notes))
     elif rule == "stem":
         row.attempt("length", lambda: _length(pts, spacing))
         row.attempt("length_walk", lambda: _walk(pts))
@@ -216,12 +199,20 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
 
 
 def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int, str], units: str,
-                voxel_cm: Optional[float] = None, progress: bool = True) -> List[Dict[str, object]]:
-    """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded)."""
+                voxel_cm: Optional[float] = None, progress: bool = True,
+                notes_by_id: Optional[Dict[int, str]] = None) -> List[Dict[str, object]]:
+    """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded).
+
+    notes_by_id: the instances file's own note per target (e.g. "no points: ..."), put first in the row's note.
+    """
     ids = sorted(set(int(i) for i in labels_by_id) | set(int(i) for i in np.unique(instance) if i > 0))
     rows = []
     for tid in tqdm(ids, desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr):
-        rows.append(compute_traits(points[instance == tid], labels_by_id.get(tid, "unknown"), units, tid, voxel_cm))
+        row = compute_traits(points[instance == tid], labels_by_id.get(tid, "unknown"), units, tid, voxel_cm)
+        given = (notes_by_id or {}).get(tid)
+        if given:
+            row["note"] = "; ".join(n for n in (given, row.get("note")) if n)
+        rows.append(row)
     return rows
 
 
@@ -235,7 +226,8 @@ def write_trait_table(instances: Path, output: Path, units: Optional[str] = None
     if Path(output).exists() and not overwrite:
         raise FileExistsError(f"{output} exists; pass --overwrite to replace it")
     cloud = read_labelled_cloud(instances)
-    rows = traits_rows(cloud.points, cloud.instance, cloud.labels_by_id, units or cloud.units, voxel_cm, progress)
+    rows = traits_rows(cloud.points, cloud.instance, cloud.labels_by_id, units or cloud.units, voxel_cm, progress,
+                       cloud.notes_by_id)
     if not rows:
         raise ValueError(f"{instances}: no instances (every point has instance 0)")
     write_traits_csv(output, rows)

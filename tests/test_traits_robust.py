@@ -1,0 +1,110 @@
+"""Leaf traits on what real reconstructions give (issue 17): sparse, one-sided, curled leaves, fallbacks, notes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ipens_plugin.formats.instances import write_instances
+from ipens_plugin.formats.traits_csv import read_traits_csv
+from ipens_plugin.traits.leaf import midrib_chart, robust_section_widths
+from ipens_plugin.traits.leaf_surface import leaf_surface, smooth_sheet
+from ipens_plugin.traits.length import centerline
+from ipens_plugin.traits.preprocess import mean_spacing
+from ipens_plugin.traits.table import compute_traits, write_trait_table
+
+REAL_LEAF = Path(__file__).parent / "data" / "traits_real_leaf_mm.txt"
+
+
+def strip(length: float, width: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    return np.stack([rng.random(n) * length, (rng.random(n) - 0.5) * width, np.zeros(n)], 1)
+
+
+def test_sparse_real_leaf_gets_every_trait_and_keeps_them_when_halved() -> None:
+    leaf = np.loadtxt(REAL_LEAF)
+    row = compute_traits(leaf, "leaf", "mm")
+    assert all(row.get(t) is not None for t in ("area", "length", "width")), row.get("note")
+    assert row["method"] == "arap" and 0.0 < row["confidence"] <= 1.0
+    # the flattened leaf's area lies between its straight extent's and its bounding box's
+    assert 0.5 * row["length"] * row["width"] < row["area"] < row["length"] * row["width"]
+    changes = []
+    for seed in range(3):
+        half = leaf[np.random.default_rng(seed).random(len(leaf)) < 0.5]
+        sub = compute_traits(half, "leaf", "mm")
+        changes += [abs(sub[t] / row[t] - 1.0) for t in ("area", "length", "width")]
+    assert np.median(changes) < 0.06 and max(changes) < 0.2
+
+
+def test_sparse_strip_is_measured_against_its_true_size() -> None:
+    # 300 points on 20 x 1.2 cm (12 per cm^2): the fixed 50 slabs of 0.1.x left each with 6 and gave no width
+    rng = np.random.default_rng(3)
+    row = compute_traits(strip(20.0, 1.2, 300, rng), "leaf", "cm")
+    assert row["width"] == pytest.approx(1.2, rel=0.12)
+    assert row["area"] == pytest.approx(24.0, rel=0.1)
+    assert row["length"] == pytest.approx(20.0, rel=0.05)
+
+
+def test_one_sided_sampling_does_not_narrow_the_slab_width() -> None:
+    rng = np.random.default_rng(4)
+    pts = strip(20.0, 1.2, 9600, rng)
+    one_sided = pts[(pts[:, 1] > 0) | (rng.random(len(pts)) < 0.25)][:, :2]
+    widths, areas, _ = robust_section_widths(one_sided, one_sided, 0.0, n_sections=20)
+    assert np.median(widths) == pytest.approx(1.2, rel=0.06)
+    assert areas.sum() == pytest.approx(24.0, rel=0.06)
+
+
+def test_curled_cross_section_unrolls_in_the_midrib_chart() -> None:
+    rng = np.random.default_rng(5)
+    n, length, width = 6000, 20.0, 1.2
+    s, u = rng.random(n) * length, rng.random(n) - 0.5  # u: arc position across, in widths
+    theta = np.pi  # a U: the section bends through 180 degrees
+    radius = width / theta
+    a = theta * u
+    pts = np.stack([s, radius * np.sin(a), radius * (1.0 - np.cos(a))], 1)
+    line = centerline(pts, mean_spacing(pts))
+    chart = midrib_chart(pts, line, bin_width=0.5)
+    across = chart[:, 1]
+    # uniform across the unrolled width: std = W / sqrt(12); a projection would give 2 / pi of the width
+    assert np.std(across) * np.sqrt(12.0) == pytest.approx(width, rel=0.03)
+    assert abs(np.corrcoef(across, u)[0, 1]) > 0.99
+
+
+def test_noise_widens_the_smoothing_patch_and_the_mesh_voxel() -> None:
+    rng = np.random.default_rng(6)
+    pts = strip(10.0, 1.2, 4800, rng)
+    noisy = pts + rng.normal(scale=0.2, size=pts.shape)
+    vertices, sigma, edge = smooth_sheet(noisy, noisy, 0.08)
+    assert sigma == pytest.approx(0.2, rel=0.15)
+    assert edge >= 1.5 * sigma - 1e-9
+    assert np.std(vertices[:, 2]) < 0.35 * np.std(noisy[:, 2])  # jitter across the sheet mostly gone
+
+
+def test_pca_plane_fallback_when_there_is_no_midrib() -> None:
+    rng = np.random.default_rng(7)
+    pts = strip(6.0, 1.5, 2000, rng)
+    out, note = leaf_surface(pts, None, mean_spacing(pts), 0.0, pts, 0.0)
+    assert out["method"] == "pca plane" and "PCA plane" in note
+    assert out["area"] == pytest.approx(9.0, rel=0.05)
+    # the widest of 50 noisy slab widths (5-slab mean) of a parallel-sided strip reads a few % high
+    assert out["width"] == pytest.approx(1.5, rel=0.08)
+    assert 0.0 < out["confidence"] <= 1.0 and out["area_hull"] <= out["area_repaired"]
+
+
+def test_instance_note_and_new_columns_reach_the_trait_table(tmp_path: Path) -> None:
+    rng = np.random.default_rng(8)
+    leaf = strip(10.0, 1.0, 3000, rng)
+    n = len(leaf)
+    export = write_instances(tmp_path / "organs", leaf, np.full((n, 3), 120, np.uint8), np.ones(n, np.int32),
+                             np.ones(n, np.float32), [{"id": 1, "label": "leaf"}, {"id": 2, "label": "leaf"}], "cm")
+    meta = json.loads((export / "instances.json").read_text())
+    meta["targets"][1]["note"] = "no points: the mask never reached this target"
+    (export / "instances.json").write_text(json.dumps(meta))
+    rows = write_trait_table(export, tmp_path / "traits.csv", progress=False)
+    read = {r["id"]: r for r in read_traits_csv(tmp_path / "traits.csv")}
+    assert read[2]["note"].startswith("no points: the mask never reached this target")
+    assert read[2]["area"] is None and read[2]["confidence"] is None
+    assert read[1]["method"] == "arap" and 0.0 < read[1]["confidence"] <= 1.0
+    assert read[1]["area"] == pytest.approx(rows[0]["area"], rel=1e-5)
