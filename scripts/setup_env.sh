@@ -3,12 +3,14 @@
 # system libraries included, at the versions in requirements/ (requirements/lock.txt comes from
 # `bash scripts/lock_env.sh`). Safe to run again: it only reinstalls when pyproject.toml, this
 # script or a file in requirements/ changed. IPENS_WITH_BROWSER=1 also installs Debian's chromium
-# for the browser test.
+# for the browser test, IPENS_WITH_SLURM=1 Debian's slurm-wlm and munge for the SLURM test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 apt_packages=(libusb-1.0-0)
 if [ "${IPENS_WITH_BROWSER:-0}" = 1 ]; then apt_packages+=(chromium); fi
+# The one-node SLURM that tests/test_trial_slurm.py starts on 127.0.0.1.
+if [ "${IPENS_WITH_SLURM:-0}" = 1 ]; then apt_packages+=(slurm-wlm munge); fi
 missing=()
 for package in "${apt_packages[@]}"; do
   dpkg -s "$package" >/dev/null 2>&1 || missing+=("$package")

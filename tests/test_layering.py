@@ -31,10 +31,13 @@ PURE = {
     "prompting": ["ipens_plugin.prompting.rear_frames", "ipens_plugin.prompting.editor",
                   "ipens_plugin.prompting.autoprompt.generate"],
     "checks": ["ipens_plugin.checks.cli", "ipens_plugin.checks.preflight"],
+    "sam2 planning": ["ipens_plugin.segmenters.capture_order", "ipens_plugin.segmenters.propagation_plan"],
+    "trial": ["ipens_plugin.trial.cli", "ipens_plugin.trial.run"],
 }
 HEAVY = ("nerfstudio", "viser")
-NO_TORCH = ["ipens_plugin.checks.cli", "ipens_plugin.checks.preflight"]
-"""`ipens-check` must answer in a second or two: not even torch is imported."""
+NO_TORCH = ["ipens_plugin.checks.cli", "ipens_plugin.checks.preflight", "ipens_plugin.trial.cli"]
+"""`ipens-check` must answer in a second or two, and `ipens-trial`'s client holds hundreds of plants in a
+small, flat memory: neither imports torch."""
 
 
 @pytest.mark.parametrize("layer", sorted(PURE))
@@ -49,7 +52,7 @@ def test_pure_layer_imports_no_framework(layer: str) -> None:
     assert result.stdout.strip() == "", f"{layer} ({', '.join(modules)}) pulls in {result.stdout.strip()}"
 
 
-def test_checks_import_no_torch() -> None:
+def test_checks_and_trial_client_import_no_torch() -> None:
     code = f"import importlib, sys\nfor name in {NO_TORCH!r}: importlib.import_module(name)\nprint('torch' in sys.modules)\n"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert result.stdout.strip() == "False", f"{', '.join(NO_TORCH)} pull in torch"
