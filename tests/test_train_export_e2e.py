@@ -12,22 +12,18 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
+from command_helpers import run_ok
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
 from ipens_plugin.formats.instances import read_labelled_cloud
 from ipens_plugin.synth import generate_scene
 
-BIN = Path(sys.executable).parent
 pytestmark = pytest.mark.slow
 
 
-def _run(args, cwd):
-    result = subprocess.run([str(BIN / args[0]), *args[1:]], cwd=cwd, capture_output=True, text=True, timeout=900)
-    assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    return result
 
 
-def _latest_run(output_dir: Path) -> Path:
+def _latestrun_ok(output_dir: Path) -> Path:
     return sorted(output_dir.glob("*/ipens-lite/*/config.yml"))[-1]
 
 
@@ -44,8 +40,8 @@ def trained(tmp_path_factory):
         "--pipeline.rear-frame-check", "False",
         "--output-dir", str(root / "runs"),
     ]
-    train = _run(["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "300", *common], root)
-    first_config = _latest_run(root / "runs")
+    train = run_ok(["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "300", *common], root)
+    first_config = _latestrun_ok(root / "runs")
     return root, scene, common, train, first_config
 
 
@@ -81,13 +77,13 @@ def test_a_short_lite_run_keeps_the_presets_learning_rate_decay(trained):
 
 def test_load_dir_only_lifts(trained):
     root, scene, common, _, config = trained
-    again = _run(
+    again = run_ok(
         ["ns-train", "ipens-lite", "--data", str(scene), "--max-num-iterations", "300",
          "--load-dir", str(config.parent / "nerfstudio_models"), "--pipeline.lifting.method", "sgd", *common],
         root,
     )
     assert "lifting only" in again.stdout and "(sgd)" in again.stdout
-    newest = _latest_run(root / "runs")
+    newest = _latestrun_ok(root / "runs")
     assert newest != config
     assert [p.name for p in (newest.parent / "nerfstudio_models").glob("*.ckpt")] == ["step-000000299.ckpt"]
     state = _checkpoint(newest)["pipeline"]
@@ -97,7 +93,7 @@ def test_load_dir_only_lifts(trained):
 def test_ns_export_instances_and_traits(trained):
     root, scene, _, _, config = trained
     out = root / "export"
-    _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
+    run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
     meta = json.loads((out / "instances.json").read_text())
     assert meta["units"] == "cm"
     cloud = read_labelled_cloud(out / "instances.ply")
@@ -117,26 +113,26 @@ def test_ns_export_instances_and_traits(trained):
     assert cloud.points[:, 2].min() > 0.5
 
     with pytest.raises(AssertionError):
-        _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
+        run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
 
     # depth refinement is on by default; switched off, the points are the field's own rendered ones.
     # (This 300-step field is ~4 cm off, beyond the 3 cm search: how much refinement gains is
     # measured by tests/test_depth_refinement.py and benchmarks/bench_lite_field.py.)
     unrefined = root / "export-unrefined"
-    _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(unrefined),
+    run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(unrefined),
           "--refine-depth", "False"], root)
     rendered = read_labelled_cloud(unrefined / "instances.ply").points
     moved = cKDTree(rendered).query(cloud.points)[0]
     assert (moved > 0.05).mean() > 0.1 and len(rendered) > 50
     # with --refine-min-gain a point moves only for a clearly better photo match: more stay put
     hesitant = root / "export-min-gain"
-    _run(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(hesitant),
+    run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(hesitant),
           "--refine-min-gain", "0.3"], root)
     moved_hesitant = cKDTree(rendered).query(read_labelled_cloud(hesitant / "instances.ply").points)[0]
     assert (moved_hesitant <= 1e-3).mean() > (moved <= 1e-3).mean()
 
     traits_out = root / "traits"
-    _run(["ipens-export", "ipens-traits", "--load-config", str(config), "--output-dir", str(traits_out)], root)
+    run_ok(["ipens-export", "ipens-traits", "--load-config", str(config), "--output-dir", str(traits_out)], root)
     with open(traits_out / "traits.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert list(rows[0])[:8] == ["id", "label", "n_points", "units", "volume", "area", "length", "width"]
@@ -147,6 +143,7 @@ _BOX_RENDER_CHECK = """
 import json, sys
 import numpy as np
 from nerfstudio.utils.eval_utils import eval_setup
+from command_helpers import run_ok
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
 from ipens_plugin.formats.prompts import load_prompts

@@ -15,6 +15,18 @@ import torch
 from torch import Tensor
 
 
+def in_box_median_index(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
+    """(index [R, 1], opacity [R]): each ray's sample where the weights of its samples inside `aabb` [2, 3]
+    reach half their sum, and that sum. `weights` [R, S], `positions` [R, S, 3], same frame as `aabb`."""
+    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
+    box_weights = weights * inside
+    opacity = box_weights.sum(dim=-1)
+    cumulative = torch.cumsum(box_weights, dim=-1)
+    half = (0.5 * opacity)[:, None]
+    index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left").clamp(max=weights.shape[-1] - 1)
+    return index, opacity
+
+
 def in_box_median_depth(weights: Tensor, positions: Tensor, t_mid: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
     """(depth [R], opacity [R]) of the samples inside `aabb` [2, 3], all in the same (training) frame.
 
@@ -23,16 +35,9 @@ def in_box_median_depth(weights: Tensor, positions: Tensor, t_mid: Tensor, aabb:
     half their sum (nerfstudio's median depth, restricted to the box); the opacity is that
     sum. A ray with no weight inside the box gets its last sample's distance and opacity 0.
     """
-    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
-    box_weights = weights * inside
-    opacity = box_weights.sum(dim=-1)
-    cumulative = torch.cumsum(box_weights, dim=-1)
-    half = (0.5 * opacity)[:, None]
-    index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left").clamp(max=t_mid.shape[-1] - 1)
+    index, opacity = in_box_median_index(weights, positions, aabb)
     depth = torch.gather(t_mid, -1, index)[:, 0]
-    empty = opacity <= 0
-    depth = torch.where(empty, t_mid[:, -1], depth)
-    return depth, opacity
+    return torch.where(opacity <= 0, t_mid[:, -1], depth), opacity
 
 
 def in_box_median_points(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
@@ -41,11 +46,5 @@ def in_box_median_points(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tu
     The position form of `in_box_median_depth`, for samples that come without ray distances
     (the model's `sample_weights`). A ray with no weight inside the box gets opacity 0.
     """
-    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
-    box_weights = weights * inside
-    opacity = box_weights.sum(dim=-1)
-    cumulative = torch.cumsum(box_weights, dim=-1)
-    half = (0.5 * opacity)[:, None]
-    index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left").clamp(max=weights.shape[-1] - 1)
-    points = torch.gather(positions, 1, index[..., None].expand(-1, 1, 3))[:, 0]
-    return points, opacity
+    index, opacity = in_box_median_index(weights, positions, aabb)
+    return torch.gather(positions, 1, index[..., None].expand(-1, 1, 3))[:, 0], opacity
