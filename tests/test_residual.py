@@ -36,9 +36,11 @@ def test_target_touching_the_border_is_kept():
 
 def test_kernel_size_changes_what_counts_as_a_speck():
     mask = np.zeros((40, 40), dtype=np.uint8)
-    mask[10:16, 10:16] = 1  # 6x6 blob: survives k=5, removed by k=7
-    assert residual_binary(mask, kernel_size=5).sum() == 36
-    assert residual_binary(mask, kernel_size=7).sum() == 0
+    mask[20:36, 20:36] = 1  # the target
+    mask[5:11, 5:11] = 1  # 6x6 blob away from it: survives k=5, removed by k=7
+    assert residual_binary(mask, kernel_size=5)[5:11, 5:11].sum() == 36
+    assert residual_binary(mask, kernel_size=7)[5:11, 5:11].sum() == 0
+    assert residual_binary(mask, kernel_size=7)[20:36, 20:36].all()
     with pytest.raises(ValueError):
         residual_binary(mask, kernel_size=0)
 
@@ -55,9 +57,9 @@ def test_multilabel_per_id_and_overlap_rule():
     assert out.dtype == labels.dtype
     assert (out[14:16, 14:16] == 2).all()
     assert out[2, 45] == 0
-    # 5 is too thin to survive its own opening; 9's closing claims the sliver
-    assert (out[31:44, 24:26] == 9).all()
-    assert set(np.unique(out)) <= {0, 2, 9}
+    # 5 is thinner than the kernel, but it is an organ, not a speck: it keeps its pixels
+    assert (out[30:45, 24:26] == 5).all()
+    assert set(np.unique(out)) == {0, 2, 5, 9}
 
 
 def test_multilabel_overlapping_claims_keep_their_original_owner():
@@ -96,7 +98,8 @@ def test_multilabel_background_claimed_by_two_goes_to_smallest_id(inner, outer):
 
 def test_config_switch_and_key():
     labels = np.zeros((20, 20), dtype=np.uint16)
-    labels[3, 3] = 1
+    labels[10:18, 10:18] = 1
+    labels[3, 3] = 1  # a speck of target 1
     assert ResidualConfig(enabled=False).apply(labels)[3, 3] == 1
     assert ResidualConfig(kernel_size=5).apply(labels)[3, 3] == 0
     assert ResidualConfig(kernel_size=5).cache_key() != ResidualConfig(kernel_size=3).cache_key()
@@ -110,9 +113,10 @@ def test_default_kernel_follows_image_height():
     assert ResidualConfig().for_height(240).kernel_size == kernel_for_height(240) == 1
     assert ResidualConfig(kernel_size=7).for_height(240).kernel_size == 7
     speck = np.zeros((720, 40), dtype=np.uint16)
-    speck[100:103, 10:13] = 1
-    assert not ResidualConfig().apply(speck).any()
-    assert ResidualConfig().apply(speck[:240]).any()
+    speck[150:200, 5:35] = 1  # the target
+    speck[100:103, 10:13] = 1  # and a speck of it
+    assert not ResidualConfig().apply(speck)[100:103].any()
+    assert ResidualConfig().apply(speck[:240])[100:103].any()
 
 
 def test_kernel_scales_with_image_height_and_keeps_thin_organs():
@@ -121,5 +125,22 @@ def test_kernel_scales_with_image_height_and_keeps_thin_organs():
     assert kernel_for_height(240) == 1
     stem = np.zeros((240, 320), dtype=np.uint8)
     stem[20:220, 150:152] = 1
-    assert not residual_binary(stem, 5).any()
     assert residual_binary(stem, kernel_for_height(240)).sum() == stem.sum()
+
+
+def test_organs_thinner_than_the_kernel_are_kept_specks_are_not():
+    """A plain 3x3 opening erases a 2-px stem and every 1-2 px grain; by reconstruction they stay whole,
+    and so does a thin part of an organ attached to a part the opening keeps."""
+    stem = np.zeros((240, 320), dtype=np.uint8)
+    stem[20:220, 150:152] = 1
+    speck = stem.copy()
+    speck[10, 10] = 1
+    kept = residual_binary(speck, 5)
+    assert kept[20:220, 150:152].all() and not kept[10, 10]
+    grain = np.zeros((40, 40), dtype=np.uint8)
+    grain[20:22, 20] = 1
+    assert residual_binary(grain, 3).sum() == 2
+    leaf = np.zeros((60, 60), dtype=np.uint8)
+    leaf[10:30, 10:30] = 1
+    leaf[30:50, 19:21] = 1  # a 2-px tip on the blade
+    assert residual_binary(leaf, 5)[30:50, 19:21].all()
