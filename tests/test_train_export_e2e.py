@@ -143,7 +143,6 @@ _BOX_RENDER_CHECK = """
 import json, sys
 import numpy as np
 from nerfstudio.utils.eval_utils import eval_setup
-from command_helpers import run_ok
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.method_configs.ipens_methods import LITE_STEPS, ipens_lite_trainer_config
 from ipens_plugin.formats.prompts import load_prompts
