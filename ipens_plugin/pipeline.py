@@ -227,7 +227,7 @@ class IPENSPipeline(VanillaPipeline):
                 progress("finding the targets' surfaces", (image_index + 1) / len(frame_of_image))
         return [torch.cat(parts).cpu().numpy() if parts else np.zeros((0, 3)) for parts in found]
 
-    def box_holding_targets(self, prompts: PromptSet, progress: Optional[ProgressFn] = None) -> Tuple[Tensor, List[int]]:
+    def lifting_box(self, prompts: PromptSet, progress: Optional[ProgressFn] = None) -> Tuple[Tensor, List[int]]:
         """The mask grid's box for lifting `prompts`, and how many surface points each target's masks showed.
 
         The box is `grid_aabb`, grown to hold the surfaces the targets' masks mark (geometry/boxes.py). With
@@ -283,7 +283,7 @@ class IPENSPipeline(VanillaPipeline):
                 f"IPENS: the attached masks are of targets {self.datamanager.mask_target_ids}, not of the prompts' "
                 f"{list(prompts.ids)}; segment_and_lift attaches the right ones"
             )
-        aabb, surface_pixels = self.box_holding_targets(prompts, progress)
+        aabb, surface_pixels = self.lifting_box(prompts, progress)
         resolution = self.config.model.mask_grid_resolution
         n_targets = len(prompts.targets)
         lifting = self.config.lifting
