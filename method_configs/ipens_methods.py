@@ -23,6 +23,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from ipens_plugin.compat import default_device_type
 from ipens_plugin.datamanager import IPENSDataManagerConfig
+from ipens_plugin.fused_adam import FusedAdamOptimizerConfig
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.pipeline import IPENSPipelineConfig
 from ipens_plugin.trainer import IPENSTrainerConfig
@@ -34,11 +35,11 @@ LOCAL_VIEWER_HOST = "127.0.0.1"
 def _optimizers(max_steps: int, field_lr: float = 1e-2) -> dict:
     return {
         "proposal_networks": {
-            "optimizer": AdamOptimizerConfig(lr=field_lr, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=field_lr, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=field_lr / 100, max_steps=max_steps),
         },
         "fields": {
-            "optimizer": AdamOptimizerConfig(lr=field_lr, eps=1e-15),
+            "optimizer": FusedAdamOptimizerConfig(lr=field_lr, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=field_lr / 100, max_steps=max_steps),
         },
         "camera_opt": {

@@ -27,7 +27,8 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.fields.base_field import Field
 from torch import Tensor, nn
 
-_PLANE_AXES = ((0, 1), (0, 2), (1, 2))
+_PLANE_AXES = torch.tensor([[0, 1], [0, 2], [1, 2]])
+"""Axes of the xy, xz and yz planes."""
 
 
 class MultiPlaneEncoding(nn.Module):
@@ -52,16 +53,46 @@ class MultiPlaneEncoding(nn.Module):
             [nn.Parameter(torch.empty(3, channels, r, r).uniform_(0.1, 0.5)) for r in resolutions]
         )
         self.padding_mode = padding_mode
+        self.channels = channels
+        self.groups = max(g for g in (1, 2) if channels % g == 0)
+        """Channel groups read as separate `grid_sample` batch entries (see `forward`)."""
         self.out_dim = channels * len(resolutions)
 
     def forward(self, positions: Tensor) -> Tensor:
-        """[P, 3] in [-1, 1] -> [P, channels * len(resolutions)] (outside: border values, or 0 with "zeros")."""
-        coords = torch.stack([positions[:, list(axes)] for axes in _PLANE_AXES])[:, :, None, :]
+        """[P, 3] in [-1, 1] -> [P, channels * len(resolutions)] (outside: border values, or 0 with "zeros").
+
+        Each plane's channels are split into `groups` batch entries of one `grid_sample` (a
+        view, same values): its CPU backward runs one thread per batch entry, and three
+        entries left one of two cores idle a third of the time (33 vs 25 ms forward +
+        backward of 49152 points at 64/128/256, 8 channels, 2 cores of an Intel Xeon).
+        The coordinates are made contiguous: strided ones took grid_sample's slow path.
+        """
+        coords = positions[:, _PLANE_AXES].permute(1, 0, 2).contiguous()[:, :, None, :]
+        coords = coords.repeat_interleave(self.groups, dim=0)
         features = []
         for planes in self.planes:
-            sampled = F.grid_sample(planes, coords, mode="bilinear", padding_mode=self.padding_mode, align_corners=True)
-            features.append(sampled[..., 0].prod(dim=0).T)
+            r = planes.shape[-1]
+            grouped = planes.view(3 * self.groups, self.channels // self.groups, r, r)
+            sampled = F.grid_sample(grouped, coords, mode="bilinear", padding_mode=self.padding_mode, align_corners=True)
+            xy, xz, yz = sampled.view(3, self.channels, -1)
+            features.append((xy * xz * yz).T)  # not prod(dim=0): its backward costs 6x as much on a CPU
         return torch.cat(features, dim=-1)
+
+
+class LInfContraction(SceneContraction):
+    """nerfacto's L-inf scene contraction, with the L-inf norm taken as max |x|.
+
+    `torch.linalg.norm(x, ord=inf, dim=-1)`, which `SceneContraction` calls, has no fast CPU
+    path: 25 ms for 131072 positions against 0.2 ms for `abs().amax()` on an Intel Xeon
+    (2 cores), which made it 15 % of an ipens-lite training step. Same values, same gradient.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(order=float("inf"))
+
+    def forward(self, positions: Tensor) -> Tensor:
+        magnitude = positions.abs().amax(dim=-1, keepdim=True)
+        return torch.where(magnitude < 1, positions, (2 - 1 / magnitude) * (positions / magnitude))
 
 
 class SceneAndObjectEncoding(nn.Module):
@@ -82,7 +113,7 @@ class SceneAndObjectEncoding(nn.Module):
         density_grid_resolution: int = 0,
     ) -> None:
         super().__init__()
-        self.contraction = SceneContraction(order=float("inf"))
+        self.contraction = LInfContraction()
         self.scene = MultiPlaneEncoding(resolutions, channels)
         self.object = MultiPlaneEncoding(object_resolutions, channels, padding_mode="zeros")
         r = density_grid_resolution
@@ -100,10 +131,25 @@ class SceneAndObjectEncoding(nn.Module):
             features = torch.cat([features, self.object(in_box)], dim=-1)
         if self.density_grid is None:
             return features, flat.new_zeros(len(flat), 1)
+        return features, self._density_offset(in_box)
+
+    def _density_offset(self, in_box: Tensor) -> Tensor:
+        """Trilinear log-density offsets [P, 1] of box coordinates [P, 3].
+
+        On a CPU, `grid_sample`'s 3D backward runs one thread per batch entry. Where the grid is
+        small against the points (the proposal's 96^3 grid, 131072 points), reading it as two
+        entries of an expanded view halves the scatter per thread for one extra grid-sized
+        gradient: 18 vs 11 ms forward + backward on 2 cores of an Intel Xeon. For ipens-lite's
+        192^3 grid and 49152 points that extra gradient costs more than it saves (16 vs 21 ms).
+        """
+        grid = self.density_grid
+        points = len(in_box)
+        entries = 2 if in_box.device.type == "cpu" and points % 2 == 0 and grid.numel() <= 16 * points else 1
+        grid = grid.expand(entries, *grid.shape[1:])
         offset = F.grid_sample(
-            self.density_grid, in_box.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
+            grid, in_box.view(entries, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
         )
-        return features, offset.view(-1, 1)
+        return offset.view(-1, 1)
 
 
 class PlaneField(Field):
