@@ -39,6 +39,7 @@ from ipens_plugin.segmenters.residual import ResidualConfig
 from ipens_plugin.segmenters.sam2 import SAM2Options
 from ipens_plugin.segmenters.weightfree.growth import WeightFreeConfig
 from ipens_plugin.surface.box_depth import in_box_median_points
+from ipens_plugin.surface.render_cache import RenderCache
 from ipens_plugin.surface.views import FieldViews
 
 ProgressFn = Callable[[str, float], None]
@@ -64,6 +65,9 @@ class IPENSPipelineConfig(VanillaPipelineConfig):
     lifting: LiftingConfig = field(default_factory=LiftingConfig)
     mask_cache_dir: Optional[Path] = None
     """Where per-frame masks are cached; default DATA/.ipens_cache/masks."""
+    render_cache_dir: Optional[Path] = None
+    """Where the trained field's frame renders are cached for segmentation and export (surface/render_cache.py);
+    default DATA/.ipens_cache/renders."""
     rear_frame_check: bool = True
     """Before training (with the other input checks, docs/checks.md), find the rear frames (SSIM, paper
     Algorithm 2) and say which lack prompts."""
@@ -120,7 +124,9 @@ class IPENSPipeline(VanillaPipeline):
         """Renderer of dataset frames through this pipeline's model."""
         if self._views is None:
             outputs = self.datamanager.train_dataparser_outputs
-            self._views = FieldViews(self.model, self.data_dir, outputs.dataparser_transform, outputs.dataparser_scale)
+            cache = RenderCache(self.config.render_cache_dir or self.data_dir / ".ipens_cache" / "renders")
+            self._views = FieldViews(self.model, self.data_dir, outputs.dataparser_transform, outputs.dataparser_scale,
+                                     cache, self.field_fingerprint)
         return self._views
 
     def get_train_loss_dict(self, step: int):
@@ -155,13 +161,16 @@ class IPENSPipeline(VanillaPipeline):
         return labels
 
     def field_fingerprint(self) -> str:
-        """A short digest of the radiance field's weights: masks carried by the field depend on them."""
+        """A short digest of the radiance field's and proposal networks' weights: renders, and masks carried by
+        the field, depend on them."""
         import hashlib
 
         digest = hashlib.sha256()
-        for name, tensor in sorted(self.model.field.state_dict().items()):
+        weights = {**self.model.field.state_dict(prefix="field."),
+                   **self.model.proposal_networks.state_dict(prefix="proposal_networks.")}
+        for name, tensor in sorted(weights.items()):
             digest.update(name.encode())
-            digest.update(tensor.detach().cpu().float().numpy().tobytes()[:4096])
+            digest.update(tensor.detach().reshape(-1)[:1024].cpu().float().numpy().tobytes())
             digest.update(str(float(tensor.detach().float().sum())).encode())
         return digest.hexdigest()[:16]
 

@@ -185,3 +185,58 @@ def test_weightfree_segmenter_renders_inside_the_plants_box(trained):
     # A 300-step 128x96 field hardly resolves the organs, so which targets show is not checked here
     # (benchmarks/bench_segmenters.py measures the quality); only that nothing unprompted does.
     assert set(check["ids"]) - {0} <= set(check["prompted"])
+
+
+_RENDER_CACHE_CHECK = """
+import json, sys
+from pathlib import Path
+import numpy as np
+import torch
+from nerfstudio.utils.eval_utils import eval_setup
+from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.surface.render_cache import RenderCache
+from ipens_plugin.surface.views import FieldViews
+
+allow_nerfstudio_checkpoints()
+_, pipeline, _, _ = eval_setup(Path(sys.argv[1]), test_mode="inference")
+views, box = pipeline.views, pipeline.model.object_aabb
+views.render_cache = RenderCache(Path(sys.argv[2]))
+outputs = pipeline.datamanager.train_dataparser_outputs
+uncached = FieldViews(pipeline.model, pipeline.data_dir, outputs.dataparser_transform, outputs.dataparser_scale)
+segmenting = views.render(1, box_training=box)          # rendered and stored
+again = views.render(1, box_training=box)               # read back
+exporting = views.render(1, stride=2)                   # every 2nd pixel of the stored stride-1 render
+hits_before_change = views.render_cache.hits
+fresh, fresh_whole = uncached.render(1, box_training=box), uncached.render(1)
+with torch.no_grad():
+    pipeline.model.field.mlp_head[2].bias += 1.0        # another field: its renders are not the old ones
+changed = views.render(1, box_training=box)
+print(json.dumps({
+    "hits_before_change": hits_before_change,
+    "hits_after_change": views.render_cache.hits,
+    "again_same": bool(np.array_equal(again.points_dataset, segmenting.points_dataset)
+                       and np.array_equal(again.rgb, segmenting.rgb)),
+    "render_deterministic": bool(np.array_equal(fresh.rgb, segmenting.rgb)
+                                 and np.allclose(fresh.z_depth, segmenting.z_depth, equal_nan=True)),
+    "export_is_every_2nd": bool(np.allclose(exporting.points_dataset, fresh_whole.points_dataset[::2, ::2], equal_nan=True)
+                                and np.array_equal(exporting.accumulation, fresh_whole.accumulation[::2, ::2])),
+    "export_stride": exporting.stride,
+    "changed_field_rerendered": bool(not np.array_equal(changed.rgb, segmenting.rgb)),
+    "fields_cached": len([p for p in Path(sys.argv[2]).iterdir() if p.is_dir()]),
+}))
+"""
+
+
+def test_render_cache_serves_the_export_from_the_segmenters_renders(trained, tmp_path):
+    """A frame the weight-free segmenter rendered is read back, not rendered again, by the export (stride 2, no box)
+    of the same field; a changed field renders anew."""
+    _, _, _, _, config = trained
+    result = subprocess.run([sys.executable, "-c", _RENDER_CACHE_CHECK, str(config), str(tmp_path / "renders")],
+                            capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    check = json.loads(result.stdout.strip().splitlines()[-1])
+    assert check["hits_before_change"] == 2
+    assert check["hits_after_change"] == 2
+    assert check["again_same"] and check["render_deterministic"]
+    assert check["export_is_every_2nd"] and check["export_stride"] == 2
+    assert check["changed_field_rerendered"] and check["fields_cached"] == 2

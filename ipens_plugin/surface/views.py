@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -24,13 +24,20 @@ from ipens_plugin.surface.refine import DepthRefinement, refine_frames
 from ipens_plugin.geometry.cameras import project_points
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.surface.frame_surface import FrameSurface
+from ipens_plugin.surface.render_cache import FrameRender, RenderCache, frame_key
 
 
 class FieldViews:
     """Renders dataset frames with a pipeline's model (no gradients)."""
 
-    def __init__(self, model: torch.nn.Module, data_dir: Path, transform_3x4: torch.Tensor, scale: float) -> None:
+    def __init__(
+        self, model: torch.nn.Module, data_dir: Path, transform_3x4: torch.Tensor, scale: float,
+        render_cache: Optional[RenderCache] = None, field_key: Optional[Callable[[], str]] = None,
+    ) -> None:
         self.model = model
+        self.render_cache = render_cache or RenderCache(None)
+        self.field_key = field_key
+        """Digest of the model's field weights, asked for at every render (training may have changed them)."""
         self.frames: DatasetFrames = load_dataset_frames(data_dir)
         self.transform_3x4 = transform_3x4.detach().cpu().double()
         self.scale = float(scale)
@@ -74,6 +81,35 @@ class FieldViews:
             self.model.train(was_training)
         return bundle, outputs
 
+    def frame_render(self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None) -> FrameRender:
+        """Colour, depth and opacity of dataset frame `frame_index` every `stride`-th pixel, with the in-box
+        depth and opacity of `box_training` ([2, 3], training frame; default the model's object box), from the
+        render cache where this field already rendered it (at this stride, or at stride 1)."""
+        box = (self.model.object_aabb if box_training is None else box_training).detach().cpu().double().numpy()
+        camera = self.cameras[frame_index]
+        numbers = torch.cat([camera.camera_to_worlds.reshape(-1), camera.fx, camera.fy, camera.cx, camera.cy,
+                             camera.width.float(), camera.height.float()]).numpy()
+        field_key = self.field_key() if self.field_key is not None else None
+        if field_key is not None:
+            for source_stride in dict.fromkeys((stride, 1)):
+                if stride % source_stride == 0:
+                    cached = self.render_cache.load(field_key, frame_key(numbers, source_stride, box))
+                    if cached is not None:
+                        return cached.every(stride)
+        _, outputs = self.frame_outputs(frame_index, stride, torch.from_numpy(box).float().to(self.model.device))
+        render = FrameRender(
+            rgb=(outputs["rgb"].clamp(0, 1) * 255).round().byte().cpu().numpy(),
+            depth=outputs["depth"][..., 0].float().cpu().numpy(),
+            accumulation=outputs["accumulation"][..., 0].float().cpu().numpy(),
+            box_depth=outputs["box_depth"][..., 0].float().cpu().numpy(),
+            box_accumulation=outputs["box_accumulation"][..., 0].float().cpu().numpy(),
+            box=box,
+            stride=stride,
+        )
+        if field_key is not None:
+            self.render_cache.save(field_key, frame_key(numbers, stride, box), render)
+        return render
+
     def render(self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None) -> FrameSurface:
         """Render dataset frame `frame_index`, every `stride`-th pixel in x and y.
 
@@ -81,19 +117,24 @@ class FieldViews:
         field puts inside that box (`box_depth.py`): thin organs get their own depth, not the
         wall's behind them.
         """
-        bundle, outputs = self.frame_outputs(frame_index, stride, box_training)
+        frame = self.frame_render(frame_index, stride, box_training)
         in_box = box_training is not None
-        depth = outputs["box_depth" if in_box else "depth"]
-        accumulation = outputs["box_accumulation" if in_box else "accumulation"]
-        points_training = bundle.origins + bundle.directions * depth
-        points = training_to_dataset_points(points_training.double().cpu(), self.transform_3x4, self.scale)
+        depth = torch.from_numpy(frame.box_depth if in_box else frame.depth)[..., None]
+        accumulation = frame.box_accumulation if in_box else frame.accumulation
+        camera = self.cameras[frame_index : frame_index + 1]
+        if frame.stride > 1:
+            camera.rescale_output_resolution(1.0 / frame.stride)
+        bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
+        origins = bundle.origins[:: frame.step, :: frame.step]
+        directions = bundle.directions[:: frame.step, :: frame.step]
+        points = training_to_dataset_points((origins + directions * depth).double(), self.transform_3x4, self.scale)
         points_dataset = points.float().numpy()
         _, z_depth = project_points(points_dataset, self.frames.c2w[frame_index], self.frames.intrinsics[frame_index])
         return FrameSurface(
             points_dataset=points_dataset,
             z_depth=z_depth.reshape(points_dataset.shape[:2]).astype(np.float32),
-            rgb=(outputs["rgb"].clamp(0, 1) * 255).round().byte().cpu().numpy(),
-            accumulation=accumulation[..., 0].float().cpu().numpy(),
+            rgb=frame.rgb,
+            accumulation=accumulation,
             stride=stride,
         )
 
