@@ -165,3 +165,25 @@ def test_rays_that_miss_the_box_are_found():
     t = torch.linspace(0, 6, 50)[:, None]
     _, weights = trilinear_corners(origins[2] + t * directions[2], AABB, 8)
     assert torch.all(weights == 0)
+
+
+def test_claimable_covers_every_point_a_move_within_reach_could_assign():
+    """A point that `claimable` rejects scores at most the threshold for every target wherever it moves
+    within the reach; a point that scores above it is claimable."""
+    generator = torch.Generator().manual_seed(4)
+    resolution = 16
+    scores = torch.full((2, resolution, resolution, resolution), -1.0)
+    scores[0, 3:5, 4:6, 10:12] = 2.0
+    scores[1, 12, 12, 2] = 1.0
+    aabb = torch.tensor([[0.0, 0.0, 0.0], [1.5, 1.5, 1.5]])
+    grid = MaskGrid(resolution, aabb)
+    grid.set_scores(scores, aabb, [7, 9], ["leaf", "grain"], [0, 0])
+    reach = 0.15
+    points = torch.rand(4000, 3, generator=generator) * 1.5
+    claimable = grid.claimable(points, reach)
+    assert 0 < int(claimable.sum()) < len(points)
+    for _ in range(20):
+        moved = points + (torch.rand(4000, 3, generator=generator) * 2 - 1) * reach
+        best = grid.query(moved).float().amax(dim=-1)
+        assert not bool(((best > 0) & ~claimable).any())
+    assert bool(claimable[grid.query(points).float().amax(dim=-1) > 0].all())

@@ -102,6 +102,27 @@ class MaskGrid(nn.Module):
         """Scores of every target at training-frame points [..., 3] -> [..., N]."""
         return query_grid(self.scores, self.aabb, positions)
 
+    def claimable(self, positions: Tensor, reach: float, score_threshold: float = 0.0) -> Tensor:
+        """[P] bool: whether some target scores above `score_threshold` within `reach` (training units, per axis)
+        of each training-frame point [P, 3], so that the point, moved that far, could belong to it.
+
+        The export refines only such points: one that no target can claim stays background wherever
+        its depth refinement would move it. Exact, not a guess: a point's score interpolates the 8
+        corners of its cell, so the targets' corners dilated by the reach plus one cell cover every
+        position that could score above the threshold.
+        """
+        resolution = self.scores.shape[-1]
+        cell = ((self.aabb[1] - self.aabb[0]) / (resolution - 1)).min().clamp_min(1e-12)
+        radius = int(torch.ceil(reach / cell)) + 1
+        reached = (self.scores > score_threshold).any(dim=0).float()[None, None]
+        for kernel in ((2 * radius + 1, 1, 1), (1, 2 * radius + 1, 1), (1, 1, 2 * radius + 1)):  # a cube, axis by axis
+            reached = F.max_pool3d(reached, kernel_size=kernel, stride=1, padding=tuple(k // 2 for k in kernel))
+        reached = reached[0, 0] > 0
+        continuous = (positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0]).clamp_min(1e-12) * (resolution - 1)
+        inside = ((continuous >= 0) & (continuous <= resolution - 1)).all(dim=-1)
+        index = continuous.floor().long().clamp(0, resolution - 1)
+        return inside & reached[index[:, 2], index[:, 1], index[:, 0]]
+
     def get_extra_state(self) -> Dict[str, Any]:
         return {"target_ids": list(self.target_ids), "labels": list(self.labels), "resolution": self.resolution,
                 "surface_pixels": list(self.surface_pixels)}

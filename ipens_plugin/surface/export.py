@@ -4,7 +4,9 @@ Each frame is rendered; a pixel whose ray is opaque gives its median-depth surfa
 (dataset frame and units) and its rendered colour. Points outside the mask grid's box are
 left out (walls, floor). By default each point is then slid along its ray to where the
 photos of neighbouring frames agree best (`surface/refine.py`): the field's depth of
-dark, weakly textured surfaces is centimetres off, the photos' is not. A point's instance
+dark, weakly textured surfaces is centimetres off, the photos' is not. Only points that a
+target could claim after moving are refined (`MaskGrid.claimable`); pot, soil and the rest
+stay where they were rendered, as background. A point's instance
 is the target whose grid score at the point itself (trilinear) is highest and above the
 threshold; that score is exported with it. The score at the point, not the ray's
 weight-averaged M(r): a refined point may have left the blur of weights it came from
@@ -132,17 +134,26 @@ def collect_surface_points(
 
 
 def refine_surface_points(
-    views: FieldViews, surface: SurfacePoints, refinement: DepthRefinement, aabb_training: torch.Tensor
+    views: FieldViews, surface: SurfacePoints, refinement: DepthRefinement, aabb_training: torch.Tensor,
+    picked: Optional[List[np.ndarray]] = None,
 ) -> SurfacePoints:
     """`surface` with every frame's points slid along their rays to where the photos agree; points
-    that this moves out of `aabb_training` [2, 3] are dropped, as if they had been rendered there."""
-    refined = views.refine_points(surface.points, surface.occluder_z_depth, surface.stride, refinement)
-    inside = [views.in_box(points, aabb_training) for points in refined]
-    return replace(
-        surface,
-        points=[points[keep] for points, keep in zip(refined, inside)],
-        colours=[colours[keep] for colours, keep in zip(surface.colours, inside)],
-    )
+    that this moves out of `aabb_training` [2, 3] are dropped, as if they had been rendered there.
+
+    With `picked` (per frame, [M] bool over its points), only the picked points are refined; the
+    others stay where they were rendered."""
+    if picked is None:
+        picked = [np.ones(len(points), bool) for points in surface.points]
+    refined = views.refine_points([points[pick] for points, pick in zip(surface.points, picked)],
+                                  surface.occluder_z_depth, surface.stride, refinement)
+    points, colours = [], []
+    for frame_points, frame_colours, pick, moved in zip(surface.points, surface.colours, picked, refined):
+        frame_points = frame_points.copy()
+        frame_points[pick] = moved
+        keep = ~pick | views.in_box(frame_points, aabb_training)
+        points.append(frame_points[keep])
+        colours.append(frame_colours[keep])
+    return replace(surface, points=points, colours=colours)
 
 
 def collect_instance_points(
@@ -160,7 +171,12 @@ def collect_instance_points(
     target_ids = np.asarray([0] + grid.target_ids, dtype=np.int32)
     surface = collect_surface_points(views, grid.aabb, stride, min_opacity)
     if refinement is not None:
-        surface = refine_surface_points(views, surface, refinement, grid.aabb)
+        stacked = np.concatenate(surface.points)
+        training = dataset_to_training_points(torch.from_numpy(stacked), views.transform_3x4, views.scale)
+        reach_training = refinement.search * views.scale
+        claimable = grid.claimable(training.float().to(grid.aabb.device), reach_training, score_threshold).cpu().numpy()
+        picked = np.split(claimable, np.cumsum([len(points) for points in surface.points])[:-1])
+        surface = refine_surface_points(views, surface, refinement, grid.aabb, picked)
     all_points = np.concatenate(surface.points)
     training = dataset_to_training_points(torch.from_numpy(all_points), views.transform_3x4, views.scale)
     channel, best = assign_instances(grid.query(training.float().to(grid.aabb.device)).float().cpu(), score_threshold)

@@ -29,6 +29,7 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Deque, Dict, Sequence
 
+from ipens_plugin.runtime import OPENMP_SPIN_COUNT
 from ipens_plugin.formats.atomic import atomic_directory, atomic_write_text
 from ipens_plugin.trial.config import PlantSteps
 from ipens_plugin.trial.manifest import Plant
@@ -190,6 +191,7 @@ def run_plant(job: PlantJob) -> PlantResult:
                            "killed by a signal (out of memory?)", str(last), {}, started, time.time(), worker)
     log_path = attempt_log_path(job.output, plant_id, job.run_id, made + 1)
     env = dict(os.environ, OMP_NUM_THREADS=str(job.cpus), MKL_NUM_THREADS=str(job.cpus), PYTHONUNBUFFERED="1")
+    env.setdefault("GOMP_SPINCOUNT", OPENMP_SPIN_COUNT)  # workers share a node: see ipens_plugin/runtime.py
     times: Dict[str, float] = {}
     with open(log_path, "w") as log:
         log.write(f"# plant {plant_id}, worker {worker}, config {job.config_hash}, run {job.run_id}\n")

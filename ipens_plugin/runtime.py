@@ -1,0 +1,40 @@
+"""Process-wide settings of IPENS's commands, applied when the package is first imported.
+
+- Third-party deprecation warnings are silenced: nerfstudio 1.1 on torch 2.x warns on every
+  camera ray batch (non-tuple indexing), at every import (`torch.cuda.amp.custom_fwd`) and
+  at trainer set-up, which buried IPENS's own messages. Only warnings attributed to
+  nerfstudio's and torch's own modules with these deprecation texts are dropped; IPENS's
+  warnings and every other warning still show.
+- OpenMP threads spin for at most 10 000 iterations before they sleep (`GOMP_SPINCOUNT`,
+  unless set, when torch is not yet loaded). With libgomp's default spin, a 2-thread torch
+  process that shares its 2 cores with any other busy process slows down 10-30x: ipens-lite
+  steps of 0.13 s took 2.8-3.2 s beside one other busy process, and a depth-refinement frame
+  0.6 s took 27 s (Intel Xeon, 2 cores). With the short spin the step took 0.33 s there and
+  0.15 s on the quiet machine (a passive wait: 0.22 and 0.18 s). `ns-train` loads torch
+  before this package, so the demo, the tests and the trial runner set it in the environment
+  (docs/cpu.md).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+THIRD_PARTY_DEPRECATIONS = (
+    (FutureWarning, r"`torch\.cuda\.amp\.", r"nerfstudio\."),
+    (FutureWarning, r"`torch\.jit\.script` is deprecated", r"torch\."),
+    (UserWarning, r"Using a non-tuple sequence for multidimensional indexing", r"nerfstudio\."),
+    (UserWarning, r"This DataLoader will create \d+ worker processes", r"torch\.utils\.data"),
+    (UserWarning, r"Converting a tensor with requires_grad=True to a scalar", r"nerfstudio\."),
+)
+"""(category, message regex, module regex) of the warnings dropped."""
+OPENMP_SPIN_COUNT = "10000"
+
+
+def apply() -> None:
+    """Silence the third-party deprecations above and shorten OpenMP's spin."""
+    for category, message, module in THIRD_PARTY_DEPRECATIONS:
+        warnings.filterwarnings("ignore", message=message, category=category, module=module)
+    if "torch" not in sys.modules:
+        os.environ.setdefault("GOMP_SPINCOUNT", OPENMP_SPIN_COUNT)
