@@ -1,0 +1,144 @@
+"""`ipens-compare SCENE NAME=EVAL ...`: the accuracy of several runs on one generated scene, side by side.
+
+The demo lifts the same trained field twice, once from masks its weight-free segmenter grew from the
+recorded clicks and once from the scene's true 2D masks (what a perfect 2D segmenter such as SAM2
+would hand the pipeline), and scores both with `ipens-eval`. This prints the two scores next to each
+other with the organs' widths in pixels, and says, class by class, which half of the pipeline
+limits the result: the 2D masks (the true masks do much better) or the field and lifting (even the
+true masks do not). EVAL folders are `ipens-eval --output` folders (segmentation.csv,
+traits_eval.csv).
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import tyro
+from skimage.morphology import skeletonize
+
+from ipens_plugin.cli import run_command
+from ipens_plugin.evaluation.evaluate import load_truth
+from ipens_plugin.formats.label_images import read_label_png
+
+MASKS_GAP_IOU = 0.15
+"""A class whose IoU with the true masks beats the first row's by this much is limited by the 2D masks."""
+FIELD_LIMIT_IOU = 0.5
+"""A class whose IoU stays below this even with the true masks is limited by the field and lifting."""
+
+
+@dataclass
+class CompareArgs:
+    """Print several runs' accuracy on one generated scene side by side."""
+
+    scene: tyro.conf.Positional[Path]
+    """Scene folder written by ipens-synth (gt/masks, gt/instances.json)."""
+    rows: tyro.conf.Positional[List[str]]
+    """NAME=EVAL_DIR for each run, first the one to explain (e.g. "clicks=out/eval")."""
+
+
+def organ_widths_px(scene: Path, every: int = 4) -> Dict[str, float]:
+    """Median width in pixels of each organ class in the scene's true masks (area / skeleton length of each
+    organ in every `every`-th frame): what the field must resolve."""
+    _, _, class_of, _, _ = load_truth(scene)
+    widths: Dict[str, List[float]] = {}
+    for path in sorted((Path(scene) / "gt" / "masks").glob("*.png"))[::every]:
+        labels = read_label_png(path)
+        for organ in np.unique(labels[labels > 0]):
+            mask = labels == organ
+            length = int(skeletonize(mask).sum())
+            if length and int(organ) in class_of:
+                widths.setdefault(class_of[int(organ)], []).append(float(mask.sum()) / length)
+    return {name: float(np.median(values)) for name, values in sorted(widths.items())}
+
+
+def _read_rows(path: Path) -> List[Dict[str, str]]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def class_iou(eval_dir: Path) -> Dict[str, float]:
+    """Class -> 3D IoU from an ipens-eval folder."""
+    return {r["class"]: float(r["iou"]) for r in _read_rows(Path(eval_dir) / "segmentation.csv") if r["level"] == "class"}
+
+
+def trait_median_errors(eval_dir: Path) -> Dict[Tuple[str, str], Tuple[float, int, int]]:
+    """(trait, class) -> (median relative error, organs measured, organs missing) from an ipens-eval folder."""
+    out = {}
+    for r in _read_rows(Path(eval_dir) / "traits_eval.csv"):
+        if r["class"] != "all":
+            out[(r["trait"], r["class"])] = (float(r["median_rel"]), int(r["n"]), int(r["n_missing"]))
+    return out
+
+
+def limiting_parts(first: Dict[str, float], truth: Dict[str, float], widths: Dict[str, float]) -> List[str]:
+    """One line per class saying what limits the first row's IoU, judged against the true-mask row."""
+    lines = []
+    for name in sorted(first):
+        ours, best = first[name], truth.get(name, float("nan"))
+        width = f"{widths[name]:.1f} px wide" if name in widths else "width unknown"
+        if best - ours >= MASKS_GAP_IOU:
+            why = (f"the 2D masks: true masks reach {best:.2f}; a better 2D segmenter (--pipeline.segmenter sam2 "
+                   "with a checkpoint, docs/segmenters.md) closes this gap")
+        elif best < FIELD_LIMIT_IOU:
+            why = (f"the radiance field and lifting: even true masks reach only {best:.2f} for organs {width} "
+                   "(the CPU field does not resolve them; more pixels per organ or training longer does)")
+        else:
+            why = "neither half by much: both rows agree"
+        lines.append(f"  {name:<8} IoU {ours:.2f} ({width}) is limited by {why}")
+    return lines
+
+
+def report(scene: Path, rows: Sequence[Tuple[str, Path]]) -> str:
+    """The side-by-side text."""
+    widths = organ_widths_px(scene)
+    ious = [class_iou(path) for _, path in rows]
+    traits = [trait_median_errors(path) for _, path in rows]
+    names = [name for name, _ in rows]
+    column = max(16, *(len(n) for n in names)) + 2
+    lines = ["Organ widths in the images (median, px): " + ", ".join(f"{k} {v:.1f}" for k, v in widths.items()), ""]
+    lines.append("3D segmentation IoU".ljust(24) + "".join(n.rjust(column) for n in names))
+    for name in sorted(set().union(*ious)):
+        lines.append(f"  {name}".ljust(24) + "".join(f"{iou.get(name, float('nan')):.3f}".rjust(column) for iou in ious))
+    lines.append("")
+    lines.append("Trait median |error|".ljust(24) + "".join(n.rjust(column) for n in names))
+    for key in sorted(set().union(*traits)):
+        cells = []
+        for table in traits:
+            error, measured, missing = table.get(key, (float("nan"), 0, 0))
+            value = f"{100 * error:.0f} %" if measured else "-"
+            cells.append((value + (f" ({missing} none)" if missing else "")).rjust(column))
+        lines.append(f"  {key[1]} {key[0]}".ljust(24) + "".join(cells))
+    if len(rows) > 1:
+        lines += ["", f"What limits '{names[0]}':", *limiting_parts(ious[0], ious[1], widths)]
+    return "\n".join(lines)
+
+
+def run(args: CompareArgs) -> int:
+    rows = []
+    for row in args.rows:
+        name, sep, path = row.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"ipens-compare: a row is NAME=EVAL_DIR, not {row!r}")
+        for table in ("segmentation.csv", "traits_eval.csv"):
+            if not (Path(path) / table).is_file():
+                raise FileNotFoundError(f"ipens-compare: {Path(path) / table} is missing (run ipens-eval --output {path})")
+        rows.append((name, Path(path)))
+    print(report(args.scene, rows))
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    return run_command("ipens-compare", CompareArgs, run, (FileNotFoundError, ValueError), argv, __doc__)
+
+
+def entrypoint() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()

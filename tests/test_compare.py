@@ -1,0 +1,72 @@
+"""ipens-compare on real ipens-eval folders of a generated scene: side-by-side figures and what limits the first row."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from ipens_plugin.evaluation import compare, evaluate
+from ipens_plugin.formats.instances import write_instances
+from ipens_plugin.synth import generate_scene
+from ipens_plugin.synth.generate import read_surface_ply
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory):
+    """A scene, and ipens-eval folders of two exports of its true surface: all organs, and all but the grains."""
+    root = tmp_path_factory.mktemp("compare")
+    scene = generate_scene(root / "scene", "rice", seed=1, frames=8, width=160, height=120)
+    points, colours, instance = read_surface_ply(scene / "gt" / "surface.ply")
+    meta = json.loads((scene / "gt" / "instances.json").read_text())
+    class_of = {int(i["id"]): i["class"] for i in meta["instances"]}
+    targets = [{"id": i, "label": c} for i, c in sorted(class_of.items())]
+    without_grains = np.where(np.isin(instance, [i for i, c in class_of.items() if c == "grain"]), 0, instance)
+    folders = {}
+    for name, labels in (("no-grains", without_grains), ("truth", instance)):
+        export = write_instances(root / name, points, colours, labels, np.ones(len(points), np.float32), targets, "cm")
+        assert evaluate.main([str(export), str(scene), "--output", str(root / name / "eval"), "--quiet"]) == 0
+        folders[name] = root / name / "eval"
+    return scene, folders
+
+
+def test_organ_widths_follow_the_masks(scored, tmp_path):
+    scene, _ = scored
+    widths = compare.organ_widths_px(scene)
+    assert set(widths) == {"grain", "leaf", "stem"}
+    assert all(0.5 < w < 20 for w in widths.values())
+    # A mask drawn 3 px wider everywhere measures about 3 px wider.
+    wide = tmp_path / "wide"
+    (wide / "gt").mkdir(parents=True)
+    for name in ("instances.json", "surface.ply"):
+        (wide / "gt" / name).write_bytes((scene / "gt" / name).read_bytes())
+    (wide / "gt" / "masks").mkdir()
+    for path in sorted((scene / "gt" / "masks").glob("*.png")):
+        labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        canvas = np.zeros_like(labels)
+        for row in range(20, 100, 20):
+            canvas[row : row + 3, 10:150] = labels.max()
+        cv2.imwrite(str(wide / "gt" / "masks" / path.name), canvas)
+    measured = compare.organ_widths_px(wide)
+    assert list(measured.values()) == [pytest.approx(3.0, abs=0.3)]
+
+
+def test_report_sets_rows_side_by_side_and_blames_the_masks_for_missing_grains(scored, capsys):
+    scene, folders = scored
+    assert compare.main([str(scene), f"no-grains={folders['no-grains']}", f"truth={folders['truth']}"]) == 0
+    text = capsys.readouterr().out
+    grain_row = next(line for line in text.splitlines() if line.strip().startswith("grain ") and "IoU" not in line)
+    assert grain_row.split()[1:] == ["0.000", "1.000"]
+    grain_limit = next(line for line in text.splitlines() if "grain" in line and "limited by" in line)
+    assert "the 2D masks" in grain_limit
+    leaf_limit = next(line for line in text.splitlines() if "leaf" in line and "limited by" in line)
+    assert "neither half" in leaf_limit
+
+
+def test_bad_rows_are_refused(scored, tmp_path, capsys):
+    scene, folders = scored
+    assert compare.main([str(scene), "no-equals-sign"]) == 2
+    assert compare.main([str(scene), f"missing={tmp_path}"]) == 2
+    assert "segmentation.csv is missing" in capsys.readouterr().err
