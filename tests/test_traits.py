@@ -262,7 +262,7 @@ def test_quadric_projection_denoises_without_shrinking() -> None:
     assert abs(quad.mean() - 1.0) < 0.003 < abs(plane.mean() - 1.0)
 
 
-def test_section_widths_from_variance_ignore_in_plane_noise() -> None:
+def test_section_widths_from_side_quantiles_ignore_in_plane_noise() -> None:
     rng = np.random.default_rng(6)
     strip = rectangle(20, 1.5, 400, rng)[:, :2]
     noisy = strip + rng.normal(scale=0.1, size=strip.shape)

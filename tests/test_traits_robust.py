@@ -10,10 +10,11 @@ import pytest
 
 from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.formats.traits_csv import read_traits_csv
-from ipens_plugin.traits.leaf import midrib_chart, robust_section_widths
+from ipens_plugin.traits.leaf import midrib_chart, robust_section_widths, side_extent
 from ipens_plugin.traits.leaf_surface import leaf_surface, smooth_sheet
 from ipens_plugin.traits.length import centerline
 from ipens_plugin.traits.preprocess import mean_spacing
+from ipens_plugin.traits.shape import estimate_noise
 from ipens_plugin.traits.table import compute_traits, write_trait_table
 
 REAL_LEAF = Path(__file__).parent / "data" / "traits_real_leaf_mm.txt"
@@ -35,7 +36,9 @@ def test_sparse_real_leaf_gets_every_trait_and_keeps_them_when_halved() -> None:
         half = leaf[np.random.default_rng(seed).random(len(leaf)) < 0.5]
         sub = compute_traits(half, "leaf", "mm")
         changes += [abs(sub[t] / row[t] - 1.0) for t in ("area", "length", "width")]
-    assert np.median(changes) < 0.06 and max(changes) < 0.2
+    # 135 to 162 points left, 3 area slabs: one half reads its area 21 % larger (the per-side quantile of a slab
+    # over which the blade tapers follows its wider end); the median is 1.9 %
+    assert np.median(changes) < 0.04 and max(changes) < 0.25
 
 
 def test_sparse_strip_is_measured_against_its_true_size() -> None:
@@ -54,6 +57,41 @@ def test_one_sided_sampling_does_not_narrow_the_slab_width() -> None:
     widths, areas, _ = robust_section_widths(one_sided, one_sided, 0.0, n_sections=20)
     assert np.median(widths) == pytest.approx(1.2, rel=0.06)
     assert areas.sum() == pytest.approx(24.0, rel=0.06)
+
+
+def test_interior_hole_does_not_widen_the_slab_width() -> None:
+    # the inner half of the blade missing over its middle half: the variance width read 1.59 there (+32 %)
+    rng = np.random.default_rng(11)
+    pts = strip(20.0, 1.2, 9600, rng)[:, :2]
+    holed = pts[~((np.abs(pts[:, 1]) < 0.3) & (pts[:, 0] > 5.0) & (pts[:, 0] < 15.0))]
+    widths, areas, _ = robust_section_widths(holed, holed, 0.0, n_sections=20)
+    assert widths.max() < 1.2 * 1.08
+    assert areas.sum() == pytest.approx(24.0, rel=0.06)
+
+
+def test_side_extent_takes_the_noise_blur_out_of_the_rim() -> None:
+    rng = np.random.default_rng(12)
+    for sigma in (0.0, 0.1, 0.3):
+        across = rng.uniform(-1.0, 1.0, 200000) + rng.normal(scale=sigma, size=200000) if sigma else \
+            rng.uniform(-1.0, 1.0, 200000)
+        d = across[across >= 0]
+        raw = np.quantile(d, 0.9) / 0.9
+        assert float(side_extent(np.quantile(d, 0.9), 0.9, sigma)) == pytest.approx(1.0, rel=0.01)
+        if sigma >= 0.3:
+            assert raw > 1.05  # the uncorrected quantile grows with the noise
+
+
+def test_noise_estimate_does_not_grow_when_a_curved_sheet_is_thinned() -> None:
+    # a cylinder of radius 1: a local plane's residual holds the curvature, which grows as the patch widens
+    rng = np.random.default_rng(13)
+    sigma = 0.02
+    estimates = []
+    for density in (400.0, 25.0):
+        n = int(6.0 * 6.0 * density)
+        angle, z = rng.random(n) * 6.0, rng.random(n) * 6.0
+        pts = np.stack([np.cos(angle), np.sin(angle), z], 1) + rng.normal(scale=sigma, size=(n, 3))
+        estimates.append(estimate_noise(pts))
+    assert estimates[0] == pytest.approx(sigma, rel=0.15) and estimates[1] == pytest.approx(sigma, rel=0.15)
 
 
 def test_curled_cross_section_unrolls_in_the_midrib_chart() -> None:

@@ -17,22 +17,24 @@ of the section profile after a 3-section running median (one noisy section does 
 `width_max_raw` is the paper's plain maximum. Both follow the mesh's rim, which noise pushes out.
 
 Noise-robust width and area (`dense_chart`, `robust_section_widths`): every input point is mapped
-into the flattening, and slabs across the leaf give a width from the points' variance less the
-noise variance (the slab's two halves weighted equally, so one-sided sampling does not narrow it),
-and an area from those widths and the points' counts. `midrib_chart` follows a curled section's
+into the flattening, and slabs across the leaf give a width from the 90 % quantile of each side's
+distances from the slab's middle, the noise's blur of the rim taken out (each side on its own, so
+one-sided sampling does not narrow it; a quantile, so an interior hole does not widen it), and an
+area from those widths and the points' counts. `midrib_chart` follows a curled section's
 arc, so a U-shaped or rolled blade starts ARAP unrolled.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 from scipy.ndimage import median_filter
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import factorized
+from scipy.special import ndtr
 from scipy.spatial import cKDTree
 
 from ipens_plugin.traits.length import Centerline
@@ -273,50 +275,88 @@ def dense_chart(vertices: np.ndarray, uv: np.ndarray, dense: np.ndarray, k: int 
     return uv[near] + np.einsum("mi,mij->mj", off, jac[near])
 
 
-def _balanced_variance(b: np.ndarray, bins: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Per-slab variance of `b` with the slab's two halves weighted equally.
+FAR_AWAY_SIGMAS = 1e3
+"""A far rim this many sigma away sends no points across the middle (G(-1000) is 0 in floating point)."""
+RIM_QUANTILE = 0.9
+"""Each side of a slab is measured at the 90 % quantile of its points' distances from the slab's middle."""
 
-    A camera that sees one half of a blade better samples it more densely, and the plain variance of a
-    strip sampled four times more on one side reads it ~13 % narrower. Equal total weight for the points
-    left and right of the slab's middle undoes such a step at the midrib; the middle is the midpoint of
-    the second-lowest and second-highest points (one stray point does not move it, and the density on
-    either side does not either, unlike the mean or a balance point, which both drift to the dense side).
-    A uniformly sampled strip keeps nearly equal weights.
+
+FAR_RIM_ROUNDS = 3
+"""Rounds of re-solving each side with the other side's extent: a narrow blade under noise (2 mm on a 1 cm rice blade)
+has its far rim within a few sigma of the middle; three rounds move the extents by under 0.1 %."""
+
+
+def _smeared_tail(t: np.ndarray) -> np.ndarray:
+    """G(t) = t Phi(t) + phi(t): the integral of the normal CDF up to t (the mass of a blurred half-line)."""
+    return t * ndtr(t) + np.exp(-0.5 * t * t) / np.sqrt(2.0 * np.pi)
+
+
+def side_extent(d_q: np.ndarray, q: float, sigma: float, far: Optional[np.ndarray] = None,
+                iterations: int = 60) -> np.ndarray:
+    """Extent L of one side of a strip whose distances from an inner line have q-quantile `d_q`, under noise sigma.
+
+    Distances d >= 0 from a line inside the strip are uniform on [0, L] when clean (d_q = q L). Jitter of
+    standard deviation sigma across the strip gives them the density Phi((L - d) / sigma) - Phi((-F - d) / sigma)
+    (the near rim at L blurred, and points of the far side, whose rim is at -F, crossing the line; `far` = F,
+    None for a far side much wider than sigma). Its mass up to x is M(x) = sigma [G(L / s) - G((L - x) / s)
+    - G(-F / s) + G((-F - x) / s)]; L solves M(d_q) = q M(inf), one root, found by bisection for every entry.
+    """
+    d_q = np.asarray(d_q, dtype=np.float64)
+    if sigma <= 0:
+        return d_q / q
+    f = np.full_like(d_q, FAR_AWAY_SIGMAS * sigma) if far is None else np.asarray(far, dtype=np.float64)
+    far_tail = _smeared_tail(-f / sigma)
+    far_part = _smeared_tail((-f - d_q) / sigma) - far_tail
+    lo = np.zeros_like(d_q)
+    hi = d_q / q + 10.0 * sigma
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        total = _smeared_tail(mid / sigma) - far_tail
+        below = _smeared_tail(mid / sigma) - _smeared_tail((mid - d_q) / sigma) + far_part > q * total
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def _slab_extents(b: np.ndarray, bins: np.ndarray, counts: np.ndarray, sigma: float, min_points: int) -> np.ndarray:
+    """Per-slab width: the sum of both sides' noise-corrected extents (`side_extent`) from the slab's middle.
+
+    Why a quantile of each side and not the slab's variance: points missing inside the blade (a hole, a patch the
+    cameras did not see) raise the variance, and a section with its inner half missing reads 32 % wide, while
+    its 90 % quantile moves by 5 %; the quantile of a uniform side has a relative error of 0.33 / sqrt(n) against
+    0.45 / sqrt(n) for the variance, so sparse leaves scatter less. Each side is uniform about any middle inside
+    the strip, so the sum does not depend on where the middle falls, and a side sampled more densely than the
+    other weighs the same: the middle is the midpoint of the second-lowest and second-highest points (one stray
+    point does not move it, nor does the density on either side). Slabs under `min_points` get 0.
     """
     n = len(counts)
     order = np.lexsort((b, bins))
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    has = counts > 0
-    inner = np.where(counts >= 4, 1, 0).astype(np.int64)
-    lo = np.zeros(n)
-    hi = np.zeros(n)
-    lo[has] = b[order[starts[has] + inner[has]]]
-    hi[has] = b[order[starts[has] + counts[has].astype(np.int64) - 1 - inner[has]]]
-    middle = 0.5 * (lo + hi)
-    left = b < middle[bins]
-    n_left = np.bincount(bins[left], minlength=n).astype(np.float64)
-    n_right = counts - n_left
-    with np.errstate(invalid="ignore", divide="ignore"):
-        one_sided = (n_left == 0) | (n_right == 0)
-        w_left = np.where(one_sided, 1.0 / counts, 0.5 / n_left)
-        w_right = np.where(one_sided, 1.0 / counts, 0.5 / n_right)
-        weights = np.where(left, w_left[bins], w_right[bins])
-        mean = np.bincount(bins, weights=weights * b, minlength=n)
-        var = np.bincount(bins, weights=weights * b * b, minlength=n) - mean ** 2
-    return np.nan_to_num(var)
+    widths = np.zeros(n)
+    measured = np.flatnonzero(counts >= max(min_points, 4))
+    quantiles = np.zeros((len(measured), 2))
+    for row, k in enumerate(measured):
+        section = b[order[starts[k]:starts[k] + int(counts[k])]]
+        middle = 0.5 * (section[1] + section[-2])
+        for side, d in enumerate((middle - section[section < middle], section[section >= middle] - middle)):
+            quantiles[row, side] = np.quantile(d, RIM_QUANTILE) if len(d) >= 2 else 0.0
+    if len(measured):
+        extents = side_extent(quantiles, RIM_QUANTILE, sigma)
+        for _ in range(FAR_RIM_ROUNDS):  # each side's crossing points depend on the other side's extent
+            extents = side_extent(quantiles, RIM_QUANTILE, sigma, far=extents[:, ::-1])
+        widths[measured] = extents.sum(axis=1)
+    return widths
 
 
 def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.0, n_sections: int = 50,
                           min_points: int = 20, reliable_fraction: float = 0.5) -> Tuple[np.ndarray, np.ndarray, float]:
     """(widths [n], areas [n], section step) of a flat sheet from the spread of its points, corrected for noise.
 
-    Sections are slabs perpendicular to the PCA axis of `axis_uv`. Across a slab of a uniformly
-    sampled strip of width W the points are uniform, with variance W^2 / 12; in-plane noise of
-    standard deviation `sigma` adds sigma^2, so W = sqrt(12 (var - sigma^2)). All of a slab's points
-    carry the estimate (its relative error is about sqrt(0.2 / n)), where the extreme points of the
-    paper's min/max grow with the noise and a quantile pair uses few points near the edge. A slab's
-    area is W x step where W is at least `reliable_fraction` of the widest; narrower slabs (a
-    tapering tip, where the width changes within the slab, or the noise blurred past an end) take
+    Sections are slabs perpendicular to the PCA axis of `axis_uv`; a slab's width is the sum of its two
+    sides' extents from the 90 % quantile of their distances, corrected for in-plane noise of standard
+    deviation `sigma` (`_slab_extents`), where the extreme points of the paper's min/max grow with the
+    noise and the variance grows with interior holes. A slab's area is W x step where W is at least
+    `reliable_fraction` of the widest; narrower slabs (a tapering tip, where the width changes within the slab, or the noise blurred past an end) take
     the area of their points at the density (points per unit area) of the nearest reliable slab, so
     no point's area is lost and one-sided density changes are followed. Slabs with fewer than
     `min_points` points get width 0.
@@ -330,8 +370,7 @@ def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.
     step = (hi - lo) / n_sections
     bins = np.minimum(((a - lo) / max(step, 1e-12)).astype(np.int64), n_sections - 1)
     counts = np.bincount(bins, minlength=n_sections).astype(np.float64)
-    var = _balanced_variance(b, bins, counts)
-    widths = np.where(counts >= min_points, np.sqrt(12.0 * np.clip(np.nan_to_num(var) - sigma ** 2, 0.0, None)), 0.0)
+    widths = _slab_extents(b, bins, counts, sigma, min_points)
     areas = widths * step
     good = np.flatnonzero((widths > 0) & (widths >= reliable_fraction * widths.max()))
     if len(good):

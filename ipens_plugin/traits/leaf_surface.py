@@ -7,7 +7,7 @@ column; a fallback also says why in `note`):
 1. `arap`: the paper's path. 2D alpha shape of the leaf's midrib chart, hole filling, Loop
    subdivision (the three area stages `area_hull`, `area_repaired`, `area_subdivided`), ARAP
    flattening, every finite point mapped into the flattening (`leaf.dense_chart`), and the
-   noise-corrected slabs of `leaf.robust_section_widths`.
+   noise-corrected per-side quantile slabs of `leaf.robust_section_widths`.
 2. `midrib chart`: when the mesh or ARAP fails, the same slabs in the midrib chart itself (arc
    length along the midrib x offset across it), which unrolls a drooping, twisted blade but not
    a curled cross-section.
@@ -61,9 +61,11 @@ MESH_NOISE_VOXELS = 1.5
 """Mesh vertices at least 1.5 sigma apart (see `smooth_sheet`)."""
 MESH_MIN_VERTICES = 150
 WIDTH_SLAB_POINTS = 30
-"""Mean points per width slab (3 to 50 slabs): a slab's variance, and so its width, is then good to ~8 %."""
+"""Mean points per width slab (3 to 50 slabs): a slab's side quantiles, and so its width, are then good to ~6 %."""
 AREA_SLAB_POINTS = 80
-"""Mean points per area slab (3 to 50 slabs): the area sums every slab, so it takes fewer, fuller ones."""
+"""Mean points per area slab (3 to 50 slabs): the area sums every slab, so it takes fewer, fuller ones (on the real
+maize leaves finer slabs moved more when the leaf was subsampled: 45 points and at least 5 slabs gave a median area
+change of 5.1 % at half the points, 80 points 4.6 %)."""
 MAX_SLAB_MIN_POINTS = 20
 """A slab is measured when it holds at least half its share of points, capped at 20 (dense leaves)."""
 MIN_SLAB_MIN_POINTS = 6

@@ -1,6 +1,6 @@
 """Noise level and shape priors for noisy organ clouds.
 
-- `estimate_noise`: the scatter of points about their local surface, from local PCA planes.
+- `estimate_noise`: the scatter of points about their local surface, from local quadric fits.
 - `fit_ellipsoid_noisy`: an ellipsoid fitted to a surface cloud blurred by isotropic noise, by
   the method of moments (the grain's shape prior; the noise comes out of the fit itself).
 """
@@ -18,14 +18,16 @@ from ipens_plugin.traits.volume import TraitError
 
 def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: int = 2000,
                    seed: int = 0) -> float:
-    """Noise sigma (per coordinate) of a sampled surface: the scatter of points about their local PCA plane.
+    """Noise sigma (per coordinate) of a sampled surface: the scatter of points about their local quadric.
 
-    The smallest eigenvalue of a k-point covariance is about sigma^2 (k - 3) / k for points jittered
-    about a plane (three degrees of freedom go into the fitted plane), as long as the patch is wide
-    compared with sigma; a patch of radius comparable to sigma cannot tell jitter from surface and
-    under-reads. So k grows until the patch radius is at least 5 sigma (at most `max_k`), checked
-    on up to `n_probe` points. Curvature adds about (r^2 / 8R)^2 for a patch of radius r on a surface
-    of radius R. The median over probes (scaled to the mean) keeps rims and creases from setting it.
+    Each probe's k nearest neighbours get the least-squares height field h = quadric(x, y) in their PCA
+    frame; the residual variance is about sigma^2 (k - 6) / k (six coefficients fitted). A quadric, not a
+    plane: a plane's residual also holds the curvature, (r^2 / 8R)^2 for a patch of radius r, and r grows
+    as the sampling thins, so on real maize leaves at half their points the plane read sigma 41 % higher
+    (and the smoothing patch and mesh edge that follow sigma changed with it). A patch of radius
+    comparable to sigma cannot tell jitter from surface and under-reads, so k grows until the patch
+    radius is at least 5 sigma (at most `max_k`), checked on up to `n_probe` points. The median over
+    probes (scaled to the mean) keeps rims and creases from setting it.
     """
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 8:
@@ -40,8 +42,15 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
         dist, idx = tree.query(probes, k=k)
         nb = pts[idx]
         centred = nb - nb.mean(axis=1, keepdims=True)
-        smallest = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", centred, centred) / k)[:, 0]
-        sigma = float(np.sqrt(np.median(smallest) * k / (k - 3) * NOISE_MEDIAN_TO_MEAN))
+        _, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))
+        local = np.einsum("nki,nij->nkj", centred, evecs)  # columns: normal, then the two tangents
+        h, x, y = local[..., 0], local[..., 1], local[..., 2]
+        design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+        gram = np.einsum("nki,nkj->nij", design, design) + 1e-12 * np.eye(6)
+        coef = np.linalg.solve(gram, np.einsum("nki,nk->ni", design, h))
+        residual = h - np.einsum("nki,ni->nk", design, coef)
+        dof = max(k - 6, 1)
+        sigma = float(np.sqrt(np.median((residual ** 2).sum(axis=1) / dof) * NOISE_MEDIAN_TO_MEAN))
         radius = float(np.median(dist[:, -1]))
         if radius >= 5.0 * sigma or k >= min(max_k, len(pts)):
             break
@@ -50,8 +59,9 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
 
 
 NOISE_MEDIAN_TO_MEAN = 1.12
-"""Mean / median of the smallest local eigenvalue for Gaussian jitter about a plane (measured on jittered planes,
-sigma = 0.05 to 0.25 patch radii; tests/test_traits.py checks the recovered sigma)."""
+"""Mean / median of the per-patch residual variance (over k - 6) for Gaussian jitter (measured 0.93 to 1.16 on jittered
+planes and cylinders of radius 3, 25 to 400 points per unit area, sigma 0.01 to 0.1; the larger values where the patch
+had to grow to 5 sigma; tests/test_traits.py checks the recovered sigma)."""
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
