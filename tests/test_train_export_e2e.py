@@ -115,15 +115,16 @@ def test_ns_export_instances_and_traits(trained):
     with pytest.raises(AssertionError):
         run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(out)], root)
 
-    # depth refinement is on by default; switched off, the points are the field's own rendered ones.
-    # (This 300-step field is ~4 cm off, beyond the 3 cm search: how much refinement gains is
-    # measured by tests/test_depth_refinement.py and benchmarks/bench_lite_field.py.)
+    # depth refinement is on by default, for the points a target can claim; switched off, the points are
+    # the field's own rendered ones. (This 300-step field is ~4 cm off, beyond the 3 cm search: how much
+    # refinement gains is measured by tests/test_depth_refinement.py and benchmarks/bench_lite_field.py.)
     unrefined = root / "export-unrefined"
     run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(unrefined),
           "--refine-depth", "False"], root)
     rendered = read_labelled_cloud(unrefined / "instances.ply").points
     moved = cKDTree(rendered).query(cloud.points)[0]
-    assert (moved > 0.05).mean() > 0.1 and len(rendered) > 50
+    assert int((moved > 0.05).sum()) >= 1 and len(rendered) > 50  # few points of this tiny field are claimable
+    assert (moved <= 1e-6).mean() > 0.5  # pot and soil no target can claim stay as rendered
     # with --refine-min-gain a point moves only for a clearly better photo match: more stay put
     hesitant = root / "export-min-gain"
     run_ok(["ns-export", "ipens-instances", "--load-config", str(config), "--output-dir", str(hesitant),
