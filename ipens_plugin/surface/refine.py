@@ -12,7 +12,7 @@ more than `search`; the cost of a candidate is the mean over the better half of 
 neighbours that see it, so an occluder in a few views does not pull a point off. The
 point moves to the cheapest candidate, found coarse to fine (`COARSE_FACTOR`).
 
-Frame i's 3x9 projections are float32 multiply-adds per neighbour (`_NeighbourView`): with
+Every candidate of every patch pixel projects into a neighbour by float32 multiply-adds (`_NeighbourView`): with
 the coarse-to-fine search, a frame of 9 000 points takes 0.5 s instead of 2.8 s on 2 cores of
 an Intel Xeon.
 
