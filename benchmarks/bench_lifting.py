@@ -31,7 +31,7 @@ import torch
 
 from trained_scene import trained_pipeline
 from ipens_plugin.surface.refine import DepthRefinement
-from ipens_plugin.evaluation.evaluate import load_truth
+from ipens_plugin.evaluation.evaluate import load_truth, load_truth_meta
 from ipens_plugin.surface.export import collect_instance_points
 from ipens_plugin.evaluation.metrics import class_scores, instance_scores, transfer_labels
 from ipens_plugin.pipeline import IPENSPipeline, rays_through_box
@@ -151,7 +151,7 @@ def run_scene(
     scene_args = dict(SCENES[name])
     species = scene_args.pop("species")
     pipeline, data = trained_pipeline(species, steps=steps, **scene_args)
-    _, _, classes, _, _ = load_truth(data)
+    classes, _, _ = load_truth_meta(data)
     print(f"\n{name}: {data.name}")
     if not only_weightfree:
         run_ground_truth_masks(pipeline, data, classes, skip_timing, refine_min_gain)

@@ -49,7 +49,7 @@ flush_denormals()  # before torch's first parallel operation (renders slow down 
 from trained_scene import scene, trained_pipeline  # noqa: E402
 from bench_lifting import prompts_for_all_instances  # noqa: E402
 
-from ipens_plugin.evaluation.evaluate import load_truth  # noqa: E402
+from ipens_plugin.evaluation.evaluate import load_truth_meta  # noqa: E402
 
 from ipens_plugin.surface.frame_surface import FrameSurface  # noqa: E402
 from ipens_plugin.lifting.lift import assign_instances  # noqa: E402
@@ -242,7 +242,7 @@ def run_field_ceiling(species: str, seed: int, frames: int, steps: int) -> None:
     pipeline, data = trained_pipeline(species, steps=steps, seed=seed, frames=frames, width=width, height=height)
     source, prompts, gt = scene_inputs(data)
     dataset = source.dataset
-    _, _, classes, _, _ = load_truth(data)
+    classes, _, _ = load_truth_meta(data)
     pipeline.config.segmenter = "masks"
     pipeline.config.masks_dir = data / "gt" / "masks"
     pipeline.config.lifting.method = "linear"

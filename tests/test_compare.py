@@ -40,8 +40,7 @@ def test_organ_widths_follow_the_masks(scored, tmp_path):
     # A mask drawn 3 px wider everywhere measures about 3 px wider.
     wide = tmp_path / "wide"
     (wide / "gt").mkdir(parents=True)
-    for name in ("instances.json", "surface.ply"):
-        (wide / "gt" / name).write_bytes((scene / "gt" / name).read_bytes())
+    (wide / "gt" / "instances.json").write_bytes((scene / "gt" / "instances.json").read_bytes())
     (wide / "gt" / "masks").mkdir()
     for path in sorted((scene / "gt" / "masks").glob("*.png")):
         labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

@@ -22,7 +22,7 @@ import tyro
 from skimage.morphology import skeletonize
 
 from ipens_plugin.cli import run_command
-from ipens_plugin.evaluation.evaluate import load_truth
+from ipens_plugin.evaluation.evaluate import load_truth_meta
 from ipens_plugin.formats.label_images import read_label_png
 
 MASKS_GAP_IOU = 0.15
@@ -44,7 +44,7 @@ class CompareArgs:
 def organ_widths_px(scene: Path, every: int = 4) -> Dict[str, float]:
     """Median width in pixels of each organ class in the scene's true masks (area / skeleton length of each
     organ in every `every`-th frame): what the field must resolve."""
-    _, _, class_of, _, _ = load_truth(scene)
+    class_of, _, _ = load_truth_meta(scene)
     widths: Dict[str, List[float]] = {}
     for path in sorted((Path(scene) / "gt" / "masks").glob("*.png"))[::every]:
         labels = read_label_png(path)

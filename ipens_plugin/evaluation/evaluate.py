@@ -52,24 +52,31 @@ class EvalArgs:
     quiet: bool = False
 
 
-def load_truth(scene: Path) -> Tuple[np.ndarray, np.ndarray, Dict[int, str], Dict[int, Dict[str, float]], str]:
-    """(points, instance, class by id, traits by id, units) of a scene's gt/."""
-    gt = Path(scene) / "gt"
-    meta_path, ply_path = gt / "instances.json", gt / "surface.ply"
-    for p in (meta_path, ply_path):
-        if not p.is_file():
-            raise FileNotFoundError(f"{p} does not exist (is {scene} an ipens-synth scene?)")
+def load_truth_meta(scene: Path) -> Tuple[Dict[int, str], Dict[int, Dict[str, float]], str]:
+    """(class by id, traits by id, units) of a scene's gt/instances.json."""
+    meta_path = Path(scene) / "gt" / "instances.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{meta_path} does not exist (is {scene} an ipens-synth scene?)")
     try:
         meta = json.loads(meta_path.read_text())
         classes = {int(i["id"]): str(i["class"]) for i in meta["instances"]}
         traits = {int(i["id"]): {k: float(v) for k, v in (i.get("traits") or {}).items()} for i in meta["instances"]}
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{meta_path}: not a ground-truth instances.json ({err})") from err
+    return classes, traits, str(meta.get("units", "unit"))
+
+
+def load_truth(scene: Path) -> Tuple[np.ndarray, np.ndarray, Dict[int, str], Dict[int, Dict[str, float]], str]:
+    """(points, instance, class by id, traits by id, units) of a scene's gt/."""
+    classes, traits, units = load_truth_meta(scene)
+    ply_path = Path(scene) / "gt" / "surface.ply"
+    if not ply_path.is_file():
+        raise FileNotFoundError(f"{ply_path} does not exist (is {scene} an ipens-synth scene?)")
     fields = read_ply_vertices(ply_path)
     if "instance" not in fields:
         raise PlyError(f"{ply_path}: no instance field")
     points = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float64)
-    return points, fields["instance"].astype(np.int64), classes, traits, str(meta.get("units", "unit"))
+    return points, fields["instance"].astype(np.int64), classes, traits, units
 
 
 def _table(header: List[str], rows: List[List[object]]) -> str:
