@@ -5,7 +5,8 @@ stems), sampled area-uniformly at DENSITY points per cm^2. Prints, for each trai
 absolute relative error and R^2 against truth, clean and with realistic noise (isotropic Gaussian
 jitter of sigma = 1 mm on every coordinate, and 20 % of the points dropped on one side: 40 % of
 the points on one half, split by a random horizontal plane through the centroid), then the time
-for one plant of 40 grains, 6 leaves and 3 stems.
+for one plant of 40 grains, 6 leaves and 3 stems. Every figure comes from `traits_rows` on a labelled cloud of a
+whole plant (N_PLANTS plants), as `ipens-traits` computes it, so the grains use their plant's leaf noise.
 
 Then realistic leaves (issue 17), one degradation per case on `--n-realistic` leaves each: cross-sections
 curled into a U (180 deg) or rolled (300 deg, with 180 deg of extra twist), folded at the midrib (a 120 deg
@@ -27,12 +28,15 @@ from scipy.spatial import cKDTree
 
 from ipens_plugin.evaluation.metrics import trait_errors
 from ipens_plugin.synth import organs as og
-from ipens_plugin.traits.table import compute_traits
+from ipens_plugin.traits.table import traits_rows
 
 DENSITY = 400.0
 """Surface samples per cm^2 (about 0.5 mm apart)."""
 JITTER_CM = 0.1
 DROP_FRACTION = 0.2
+N_PLANTS = 4
+"""The organs are dealt round-robin to this many plants (8 leaves, 7 or 8 grains, 2 spikes, 1 or 2 stems each at the
+defaults), each measured as one labelled cloud by `traits_rows`: the grains take their plant's leaf noise."""
 
 TARGETS = {  # trait: (max median |rel err|, min R^2)
     "leaf length": (0.03, 0.95), "leaf width": (0.08, 0.95), "leaf area": (0.08, 0.95),
@@ -76,13 +80,27 @@ def build_organs(args: argparse.Namespace, rng: np.random.Generator) -> List[og.
     return organs
 
 
+def table(clouds: List[np.ndarray], labels: List[str]) -> List[Dict[str, object]]:
+    """The trait rows of one plant made of `clouds` (one organ each, cm), by the `ipens-traits` path.
+
+    Row k is cloud k's."""
+    points = np.concatenate(clouds)
+    instance = np.repeat(np.arange(1, len(clouds) + 1), [len(c) for c in clouds])
+    return traits_rows(points, instance, {k + 1: lab for k, lab in enumerate(labels)}, "cm", progress=False)
+
+
 def run(organs: List[og.OrganMesh], rng: np.random.Generator, noisy: bool) -> Dict[str, Tuple[list, list]]:
-    pairs: Dict[str, Tuple[list, list]] = {}
+    clouds = []
     for organ in organs:
         pts = sample(organ, rng)
-        if noisy:
-            pts = degrade(pts, rng)
-        row = compute_traits(pts, organ.label, "cm")
+        clouds.append(degrade(pts, rng) if noisy else pts)
+    rows: Dict[int, Dict[str, object]] = {}
+    for plant in range(N_PLANTS):
+        members = list(range(plant, len(organs), N_PLANTS))
+        rows.update(zip(members, table([clouds[k] for k in members], [organs[k].label for k in members])))
+    pairs: Dict[str, Tuple[list, list]] = {}
+    for k, organ in enumerate(organs):
+        row = rows[k]
         for name, key, truth_key in TRAITS[organ.label]:
             pred, true = pairs.setdefault(name, ([], []))
             value = row.get(key)
@@ -198,7 +216,7 @@ def realistic(args: argparse.Namespace, rng: np.random.Generator) -> bool:
         missing, methods = 0, set()
         for k in range(args.n_realistic):
             organ, u = shaped_leaf(rng, "rice" if k % 2 == 0 else "wheat", case)
-            row = compute_traits(realistic_sample(organ, u, case, rng), "leaf", "cm")
+            row = table([realistic_sample(organ, u, case, rng)], ["leaf"])[0]
             missing += any(row.get(t) is None for t in errors)
             methods.add(str(row.get("method")))
             for t in errors:
@@ -216,11 +234,10 @@ def plant_time(rng: np.random.Generator) -> Tuple[float, float]:
     """(wall, CPU) seconds of the trait rows of one plant; CPU time is what an unloaded machine would take."""
     organs = ([og.make_grain(rng, axis=rng.normal(size=3)) for _ in range(40)]
               + [og.make_leaf(rng, "rice") for _ in range(6)] + [og.make_stem(rng, "rice") for _ in range(3)])
-    clouds = [(sample(o, rng), o.label) for o in organs]
-    compute_traits(clouds[0][0], "grain", "cm")  # imports (Open3D) outside the timing
+    clouds, labels = [sample(o, rng) for o in organs], [o.label for o in organs]
+    table(clouds[:1], labels[:1])  # imports (Open3D) outside the timing
     start, start_cpu = time.perf_counter(), time.process_time()
-    for pts, label in clouds:
-        compute_traits(pts, label, "cm")
+    table(clouds, labels)
     return time.perf_counter() - start, time.process_time() - start_cpu
 
 

@@ -18,7 +18,7 @@ from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess
                                             project_to_local_quadrics, voxel_downsample)
 from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
-from ipens_plugin.traits.table import compute_traits
+from ipens_plugin.traits.table import compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
 
 
@@ -243,13 +243,81 @@ def test_noise_aware_ellipsoid_fit_undoes_the_jitter() -> None:
     semi = np.array([0.35, 0.15, 0.1])  # a 7 x 3 x 2 mm rice grain, in cm
     true = 4 / 3 * np.pi * semi.prod()
     clean = area_uniform_ellipsoid(semi, 20000, rng)
-    assert fit_ellipsoid_noisy(clean).volume == pytest.approx(true, rel=0.01)
-    for sigma, tol in ((0.05, 0.03), (0.1, 0.1)):  # 0.5 mm and 1 mm: a quarter and half of the grain's thickness
+    fit = fit_ellipsoid_noisy(clean)
+    assert fit.volume == pytest.approx(true, rel=0.01)
+    assert fit.semi_axes == pytest.approx(semi, rel=0.01) and fit.residual < 0.05
+    for sigma, tol in ((0.05, 0.03), (0.1, 0.03)):  # 0.5 mm and 1 mm: a quarter and half of the grain's thickness
         noisy = clean + rng.normal(scale=sigma, size=clean.shape)
         fit = fit_ellipsoid_noisy(noisy)
         assert fit.volume == pytest.approx(true, rel=tol)
         assert fit.sigma == pytest.approx(sigma, rel=0.05)
         assert alpha_solid(noisy, mean_spacing(noisy)).volume > 2 * true  # what the plain solid does with it
+
+
+def degraded_grain(rng: np.random.Generator) -> tuple:
+    """A generated rice grain at 400 points per cm^2 (~180), 1 mm jitter, 20 % dropped on one side: (points, volume)."""
+    semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    pts = area_uniform_ellipsoid(semi, 180, rng) @ rot.T + rng.normal(scale=0.1, size=(180, 3))
+    side = (pts - pts.mean(axis=0)) @ np.array([1.0, 0.0, 0.0]) > 0
+    drop = side & (rng.random(len(pts)) < 0.2 / side.mean())
+    return pts[~drop], 4 / 3 * np.pi * semi.prod()
+
+
+def test_small_noisy_grains_keep_their_volume_within_a_quarter() -> None:
+    # ~150 points with noise as wide as the grain's half-thickness: the method of moments collapsed the thin axis on a
+    # quarter of such grains (median |error| 42 %); the likelihood fit uses the whole distribution
+    rng = np.random.default_rng(21)
+    errors = []
+    for _ in range(24):
+        pts, true = degraded_grain(rng)
+        errors.append(abs(compute_traits(pts, "grain", "cm")["volume"] / true - 1.0))
+    assert np.median(errors) < 0.3
+    clean = [area_uniform_ellipsoid(np.array([0.35, 0.15, 0.1]), 180, rng) for _ in range(6)]
+    clean_errors = [abs(fit_ellipsoid_noisy(p).volume / (4 / 3 * np.pi * 0.35 * 0.15 * 0.1) - 1.0) for p in clean]
+    assert np.median(clean_errors) < 0.02  # the moments read 3.2 % at this size
+
+
+def test_known_noise_is_held_fixed_and_a_clean_grain_still_fits_its_own() -> None:
+    rng = np.random.default_rng(22)
+    semi = np.array([0.35, 0.15, 0.1])
+    noisy = area_uniform_ellipsoid(semi, 400, rng) + rng.normal(scale=0.1, size=(400, 3))
+    fit = fit_ellipsoid_noisy(noisy, sigma=0.1)
+    assert fit.sigma_given and fit.sigma == pytest.approx(0.1, rel=1e-9)
+    assert fit.volume == pytest.approx(4 / 3 * np.pi * semi.prod(), rel=0.3)
+    # a clean cloud's leaves read ~1e-4: far below the components' spacing, so the grain fits its own sigma
+    clean = area_uniform_ellipsoid(semi, 2000, rng)
+    fit = fit_ellipsoid_noisy(clean, sigma=1e-4)
+    assert not fit.sigma_given and fit.volume == pytest.approx(4 / 3 * np.pi * semi.prod(), rel=0.01)
+
+
+def test_grains_take_the_plants_leaf_noise() -> None:
+    # one reconstruction, 1 mm jitter everywhere: two leaves (6000 points each) and 40 grains of ~180 points
+    rng = np.random.default_rng(30)
+    leaves = [rectangle(10, 1.5, 400, rng) for _ in range(2)]
+    grains, volumes = [], []
+    for _ in range(40):
+        semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        grains.append(area_uniform_ellipsoid(semi, 180, rng) @ rot.T)
+        volumes.append(4 / 3 * np.pi * semi.prod())
+    clouds = [c + rng.normal(scale=0.1, size=c.shape) for c in leaves + grains]
+    labels = {k + 1: "leaf" if k < 2 else "grain" for k in range(len(clouds))}
+    instance = np.repeat(np.arange(1, len(clouds) + 1), [len(c) for c in clouds])
+    rows = traits_rows(np.concatenate(clouds), instance, labels, "cm", progress=False)
+    assert [r["id"] for r in rows] == list(range(1, 43))
+    leaf_sigma = np.median([rows[0]["noise_sigma"], rows[1]["noise_sigma"]])
+    assert leaf_sigma == pytest.approx(0.1, rel=0.05)
+    for row in rows[2:]:
+        assert row["noise_sigma"] == pytest.approx(leaf_sigma, rel=1e-9) and "the plant's" in row["note"]
+    plant = np.median([abs(r["volume"] / v - 1.0) for r, v in zip(rows[2:], volumes)])
+    own = np.median([abs(compute_traits(c, "grain", "cm")["volume"] / v - 1.0) for c, v in zip(clouds[2:], volumes)])
+    # 17 % against 34 % with each grain's own sigma (other seeds: 18 / 25 %, 19 / 28 %); the volume follows sigma
+    # about 4x (d ln V / d ln sigma ~ -4 at this size), so this also holds the leaves' estimate to ~2 %
+    assert plant < 0.22 < own
+    alone = traits_rows(np.concatenate(clouds[2:4]), np.repeat([1, 2], 180), {1: "grain", 2: "grain"}, "cm",
+                        progress=False)
+    assert all("no leaf gave one" in r["note"] for r in alone)
 
 
 def test_quadric_projection_denoises_without_shrinking() -> None:

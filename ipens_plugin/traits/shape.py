@@ -2,15 +2,20 @@
 
 - `estimate_noise`: the scatter of points about their local surface, from local quadric fits.
 - `fit_ellipsoid_noisy`: an ellipsoid fitted to a surface cloud blurred by isotropic noise, by
-  the method of moments (the grain's shape prior; the noise comes out of the fit itself).
+  maximum likelihood (the grain's shape prior; the noise comes out of the fit itself, or is given: the
+  plant's). The likelihood
+  is written here (scipy's L-BFGS maximises it) because it needs per-component area weights, which the
+  coherent-point-drift packages do not take; it beat the method of moments it replaced by 42 % -> 24 %
+  median |volume error| on noisy generated grains (numbers in its docstring).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 from ipens_plugin.traits.volume import TraitError
@@ -73,6 +78,19 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
 
 
 _SPHERE = _fibonacci_sphere(3000)
+ELLIPSOID_COMPONENTS = 300
+"""Gaussians on the unit sphere's Fibonacci points in the maximum-likelihood fit: about 0.4 mm apart on a rice grain,
+enough where the noise is wider than that (200 to 600 gave the same fits under 1 mm noise)."""
+_COMPONENTS = _fibonacci_sphere(ELLIPSOID_COMPONENTS)
+FINE_COMPONENTS, FINE_NEAREST = 2400, 24
+"""Where the fitted sigma is below the components' spacing the fit is redone on 2400 components, each point seeing the
+24 nearest of the first fit's surface: a point between coarse components pulls the surface in (a smaller ellipsoid packs them closer), so a clean
+grain read 2.2 % small on 300 (1.7 % at 150 points) and 0.9 % on 600."""
+_FINE_COMPONENTS = _fibonacci_sphere(FINE_COMPONENTS)
+ELLIPSOID_FTOL = 1e-6
+MAX_FIT_POINTS = 4000
+"""The first fit runs on at most this many points (a clean 20 000-point grain took 8.6 s on all of them)."""
+"""L-BFGS stops when the likelihood improves by less than this relative amount (2e-9 gave the same volumes, 5x slower)."""
 
 
 def _surface_moments(semi: np.ndarray):
@@ -94,46 +112,138 @@ class EllipsoidFit:
     axes: np.ndarray
     """[3, 3] rows: the axis directions."""
     residual: float
-    """RMS relative misfit of the six moments (0 for a perfect ellipsoid surface plus Gaussian noise)."""
+    """RMS relative misfit of the 2nd and 4th moments along the axes (~0 for an ellipsoid surface plus Gaussian noise)."""
+    sigma_given: bool = False
+    """True where `sigma` is the caller's (held fixed), False where the fit estimated it."""
 
     @property
     def volume(self) -> float:
         return float(4.0 / 3.0 * np.pi * np.prod(self.semi_axes))
 
 
-def fit_ellipsoid_noisy(points: np.ndarray) -> EllipsoidFit:
-    """Ellipsoid and noise level from the 2nd and 4th moments of a surface cloud along its principal axes.
+def _moment_misfit(local: np.ndarray, semi: np.ndarray, sigma: float) -> float:
+    """RMS relative misfit of the 2nd and 4th moments of `local` (points in the ellipsoid's frame) to the model's."""
+    s2, s4 = _surface_moments(semi)
+    sig2 = sigma * sigma
+    m2, m4 = (local ** 2).mean(axis=0), (local ** 4).mean(axis=0)
+    misfit = np.concatenate([(s2 + sig2) / m2 - 1.0, (s4 + 6 * sig2 * s2 + 3 * sig2 ** 2) / m4 - 1.0])
+    return float(np.sqrt(np.mean(misfit ** 2)))
 
-    Model: points = area-uniform samples of the ellipsoid + N(0, sigma^2 I). Along axis i the
-    moments are m2 = S2 + sigma^2 and m4 = S4 + 6 sigma^2 S2 + 3 sigma^4 (S2, S4 those of the
-    clean surface); three axes give six equations for (a, b, c, sigma). Even moments about the
-    centre do not change when one side of a centrally symmetric shape loses points, so a
-    one-sided drop leaves the fit nearly unbiased; the centre is the centroid, which such a drop
-    moves by a few percent of the length (on generated grains it beat the midpoint of the 2-98 %
-    extents and the coordinate-wise median). The thin axis carries the error: with sigma near the
-    grain's half-thickness, c^2 is a small difference of two large terms, so a few hundred points
-    give tens of percent (20 % even with sigma known); tens of thousands give a few percent.
+
+def _negative_loglik(theta: np.ndarray, x: np.ndarray, u: np.ndarray, idx: Optional[np.ndarray] = None):
+    """Negative log-likelihood (up to a constant) and its gradient in theta = (A [9], t [3], log sigma).
+
+    idx [n, K]: the components each point sees (its nearest, enough where sigma is below their spacing); None: all.
+    """
+    affine, shift, log_sigma = theta[:9].reshape(3, 3), theta[9:12], theta[12]
+    sig2 = np.exp(2.0 * log_sigma)
+    try:
+        v = np.linalg.solve(affine.T, u.T).T  # A^-T u: its length is the area element at u
+    except np.linalg.LinAlgError:
+        return np.inf, np.zeros_like(theta)
+    v2 = (v * v).sum(axis=1)
+    log_pi = 0.5 * np.log(v2)
+    top_pi = log_pi.max()
+    log_pi -= top_pi + np.log(np.exp(log_pi - top_pi).sum())
+    y = u @ affine.T + shift
+    n = len(x)
+    if idx is not None:
+        diff = x[:, None, :] - y[idx]  # [n, K, 3]
+        d2 = (diff * diff).sum(axis=2)
+        log_r = log_pi[idx] - d2 / (2.0 * sig2)
+    else:
+        d2 = np.maximum((x * x).sum(axis=1)[:, None] + (y * y).sum(axis=1)[None] - 2.0 * x @ y.T, 0.0)
+        log_r = log_pi[None] - d2 / (2.0 * sig2)
+    top = log_r.max(axis=1, keepdims=True)
+    r = np.exp(log_r - top)
+    total = r.sum(axis=1, keepdims=True)
+    loglik = float((top + np.log(total)).sum()) - 3.0 * n * log_sigma
+    r /= total
+    if idx is not None:
+        flat = idx.ravel()
+        ru = np.bincount(flat, weights=r.ravel(), minlength=len(u))
+        residual = np.stack([np.bincount(flat, weights=(r * diff[..., c]).ravel(), minlength=len(u))
+                             for c in range(3)], axis=1)
+    else:
+        ru = r.sum(axis=0)
+        residual = r.T @ x - y * ru[:, None]
+    # residual [M, 3]: sum_i r_ij (x_i - y_j)
+    grad_a = residual.T @ u / sig2
+    # the weights pi_j = w_j / sum w depend on A: d log w_j / dA = -v_j (A^-1 v_j)^T / |v_j|^2
+    excess = ru - n * np.exp(log_pi)
+    grad_a -= (v * (excess / v2)[:, None]).T @ np.linalg.solve(affine, v.T).T
+    grad_t = residual.sum(axis=0) / sig2
+    grad_s = float((r * d2).sum()) / sig2 - 3.0 * n
+    return -loglik, -np.concatenate([grad_a.ravel(), grad_t, [grad_s]])
+
+
+def _maximise(theta: np.ndarray, x: np.ndarray, u: np.ndarray, idx: Optional[np.ndarray],
+              fix_sigma: bool) -> np.ndarray:
+    """theta that maximises the likelihood from `theta`; with fix_sigma its log sigma (theta[12]) stays as given."""
+    options = {"maxiter": 500, "ftol": ELLIPSOID_FTOL}
+    if not fix_sigma:
+        return minimize(_negative_loglik, theta, args=(x, u, idx), jac=True, method="L-BFGS-B", options=options).x
+
+    def shape_only(free: np.ndarray):
+        value, grad = _negative_loglik(np.concatenate([free, theta[12:]]), x, u, idx)
+        return value, grad[:12]
+
+    return np.concatenate([minimize(shape_only, theta[:12], jac=True, method="L-BFGS-B", options=options).x,
+                           theta[12:]])
+
+
+def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> EllipsoidFit:
+    """Maximum-likelihood ellipsoid and noise level of a surface cloud blurred by isotropic Gaussian noise.
+
+    Model: points = area-uniform samples of the ellipsoid x = A u + t (u on the unit sphere) + N(0, sigma^2 I).
+    The surface is a mixture of Gaussians on the images of fixed sphere points u_j, each weighted by the map's
+    area element |A^-T u_j|, and (A, t, sigma) maximise the likelihood of the points (L-BFGS on the exact
+    gradient; an EM like coherent point drift's affine step converged to the same fit but took ~250 iterations at
+    1 mm noise). It uses the whole distribution of the points, not two moments: on generated 7 x 3 x 2 mm grains
+    with 1 mm noise and 20 % dropped on one side (~150 points) the median |volume error| fell from 42 % (method
+    of moments, whose thin axis collapsed to zero on a quarter of them) to 24 %, and on clean ones from 3.2 %
+    to 0.2 %. The Cramer-Rao bound there is a 42 % standard deviation of log volume with sigma unknown (22 %
+    with sigma known): one instance holds no more. `residual` is the RMS relative misfit of the six moments
+    along the fitted axes.
+
+    sigma: the noise if known (the plant's, measured on its leaves: `table.plant_noise`); it is then held fixed,
+    unless it is below the coarse components' spacing (a clean cloud: the mixture would be spiky between them).
+    On the bench's kind of noisy grains sigma given exactly took the median |volume error| from 27 % to 18-20 %, but
+    the volume follows sigma steeply (d ln V / d ln sigma -3 to -5 at sigma = the thin semi-axis): sigma 5 % high read
+    them 31 % small (signed median), 10 % low 19 % large, so a given sigma must be good to a per cent or two.
     """
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 20:
         raise TraitError(f"too few points for an ellipsoid fit ({len(pts)})")
     centre = pts.mean(axis=0)
     evals, evecs = np.linalg.eigh(np.cov((pts - centre).T))
-    axes = evecs[:, ::-1].T
     if evals[0] <= 0 or evals[0] / evals[-1] < 1e-8:
         raise TraitError("degenerate shape (flat or collinear points), no ellipsoid")
-    x = (pts - centre) @ axes.T
-    m2 = (x ** 2).mean(axis=0)
-    m4 = (x ** 4).mean(axis=0)
+    scale = np.sqrt(evals[-1])
+    x = (pts - centre) / scale  # unit-free: the optimiser's tolerances do not depend on the dataset's units
+    start = evecs @ np.diag(np.sqrt(3.0 * evals / evals[-1])) @ evecs.T
+    # a known sigma below the coarse components' spacing (a clean grain, measured on the moments' ellipsoid,
+    # which the noise only widens) would make the mixture spiky between them: sigma is then fitted
+    start_spacing = np.sqrt(4.0 * np.pi / len(_COMPONENTS)) * np.linalg.svd(start, compute_uv=False)[1]
+    fixed = sigma is not None and sigma / scale >= start_spacing
+    theta = np.concatenate([start.ravel(), np.zeros(3), [np.log(sigma / scale) if fixed else np.log(0.2)]])
+    sub = x
+    if len(x) > MAX_FIT_POINTS:  # first fit on a subset: the likelihood costs points x components per step
+        sub = x[np.random.default_rng(0).choice(len(x), MAX_FIT_POINTS, replace=False)]
+    theta = _maximise(theta, sub, _COMPONENTS, None, fixed)
+    spacing = np.sqrt(4.0 * np.pi / len(_COMPONENTS)) * np.linalg.svd(theta[:9].reshape(3, 3), compute_uv=False)[1]
+    if np.exp(theta[12]) < spacing:  # sigma below the components' spacing: they are too coarse for the surface
+        fine = _FINE_COMPONENTS @ theta[:9].reshape(3, 3).T + theta[9:12]
+        idx = cKDTree(fine).query(x, k=FINE_NEAREST)[1]  # kept through the refit: the surface moves by ~1 %
+        theta = _maximise(theta, x, _FINE_COMPONENTS, idx, fixed)
+    elif len(sub) < len(x):
+        theta = _maximise(theta, x, _COMPONENTS, None, fixed)
+    affine, shift, sigma = theta[:9].reshape(3, 3), theta[9:12], float(np.exp(theta[12]))
+    rot, semi, _ = np.linalg.svd(affine)
+    semi, sigma = semi * scale, sigma * scale
+    centre = centre + shift * scale
+    axes = rot.T  # rows, largest semi-axis first
+    local = (pts - centre) @ axes.T
+    return EllipsoidFit(semi_axes=semi, sigma=sigma, centre=centre, axes=axes,
+                        residual=_moment_misfit(local, semi, sigma), sigma_given=fixed)
 
-    def residuals(theta: np.ndarray) -> np.ndarray:
-        semi, sig2 = np.exp(theta[:3]), np.exp(2 * theta[3])
-        s2, s4 = _surface_moments(semi)
-        return np.concatenate([(s2 + sig2) / m2 - 1.0, (s4 + 6 * sig2 * s2 + 3 * sig2 ** 2) / m4 - 1.0])
-
-    start = np.log(np.concatenate([np.sqrt(3.0 * m2), [0.1 * np.sqrt(m2.min())]]))
-    fit = least_squares(residuals, start)
-    semi = np.exp(fit.x[:3])
-    order = np.argsort(semi)[::-1]
-    return EllipsoidFit(semi_axes=semi[order], sigma=float(np.exp(fit.x[3])), centre=centre, axes=axes[order],
-                        residual=float(np.sqrt(np.mean(fit.fun ** 2))))

@@ -1,11 +1,13 @@
 """Trait rows per organ (rules from the label) and the trait table (docs/formats.md §5).
 
 Rules (label, case-insensitive; a few synonyms accepted):
-- grain: `volume` = the noise-aware ellipsoid fit of all finite points (`volume_ellipsoid`,
-  `shape.fit_ellipsoid_noisy`, with its `noise_sigma`) when its moments fit within
-  ELLIPSOID_MAX_MISFIT, else the alpha-complex solid (`volume_alpha`). A rice grain is close to an
-  ellipsoid, and the fit removes the noise from the second moments, while any solid around jittered
-  points inflates by the jitter (1 mm is half a grain's thickness).
+- grain: `volume` = the maximum-likelihood ellipsoid of all finite points under isotropic noise
+  (`volume_ellipsoid`, `shape.fit_ellipsoid_noisy`, with its `noise_sigma`) when its moments fit
+  within ELLIPSOID_MAX_MISFIT, else the alpha-complex solid (`volume_alpha`). A rice grain is close to an
+  ellipsoid, and the fit takes the noise out, while any solid around jittered points inflates by the
+  jitter (1 mm is half a grain's thickness). In `traits_rows` the noise sigma is the plant's, the median
+  of its leaves' (`plant_noise`), held fixed in the fit; the grain fits its own only where no leaf gave
+  one or the plant's is below the fit's resolution (a clean cloud). `note` says which.
 - panicle (spike, ear): `volume` = the alpha-complex solid of the points after quadric MLS
   projection (`preprocess.project_to_local_quadrics`); `volume_alpha` is the solid without it.
 - grain, panicle extras: `volume_voxels` (paper), `volume_hull` (convex hull) and the surface's
@@ -52,8 +54,40 @@ MIN_POINTS = {"grain": 20, "panicle": 20, "leaf": 30, "stem": 15, "other": 20}
 SOLID_MLS_NEIGHBOURS = 40
 """Panicle points are moved onto the quadric fitted to their 40 nearest neighbours (a ~3 mm patch at the 0.5 mm
 voxel) before the alpha solid: the scatter across the surface would otherwise inflate the solid."""
-ELLIPSOID_MAX_MISFIT = 0.1
-"""A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree within 10 % RMS, else the alpha solid."""
+ELLIPSOID_MAX_MISFIT = 0.2
+"""A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree with the fitted model within 20 % RMS,
+else the alpha solid. Measured at the maximum-likelihood fit: single generated grains of 150 to 2000 points, clean or
+with 1 mm noise, stay under 0.17; a 7 x 3 x 2 mm box reads 0.26 to 0.42, two touching grains 0.03 to 0.26 (the fit
+takes much of such a misfit as noise, so this gate only catches clearly non-ellipsoidal clouds)."""
+
+@dataclass(frozen=True)
+class PlantNoise:
+    """The reconstruction's noise level, measured once per plant on organs with many points."""
+
+    sigma: float
+    """Noise standard deviation per coordinate (dataset units)."""
+    source: str
+    """Where it came from, for the row's note."""
+
+
+def plant_noise(rows: List[Dict[str, object]]) -> Optional[PlantNoise]:
+    """The median of the leaves' `noise_sigma` (None when no leaf row has one).
+
+    A grain of ~150 points jittered by its half-thickness cannot tell noise from thickness: with sigma fitted to its
+    own points the Cramer-Rao bound on its log volume is a 42 % standard deviation, 22 % with sigma known
+    (shape.fit_ellipsoid_noisy). A leaf has thousands of points on a surface that is locally a quadric, so its
+    `noise_sigma` is good to a few per cent; the median over leaves keeps one wavy or mislabelled leaf from
+    setting it.
+    The noise is taken to be the same on every organ of one reconstruction.
+    """
+    sigmas = [float(r["noise_sigma"]) for r in rows
+              if organ_rule(str(r.get("label"))) == "leaf" and r.get("noise_sigma") is not None
+              and np.isfinite(float(r["noise_sigma"]))]
+    if not sigmas:
+        return None
+    sigma = float(np.median(sigmas))
+    return PlantNoise(sigma, f"median of {len(sigmas)} lea{'f' if len(sigmas) == 1 else 'ves'}: {sigma:.3g}")
+
 
 def organ_rule(label: str) -> str:
     """'grain' | 'panicle' | 'leaf' | 'stem' | 'other' for a target label."""
@@ -80,7 +114,7 @@ class _Row:
 
 
 def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, object], rule: str,
-           dense: np.ndarray) -> Dict[str, float]:
+           dense: np.ndarray, plant_noise: Optional[PlantNoise]) -> Dict[str, float]:
     solid = alpha_solid(points, spacing)
     keep["solid"] = solid
     if solid.note:
@@ -91,16 +125,26 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
         smooth = project_to_local_quadrics(points, SOLID_MLS_NEIGHBOURS)
         out["volume"] = alpha_solid(smooth, mean_spacing(smooth)).volume
     elif rule == "grain":
+        notes = [keep["note"]] if "note" in keep else []
         try:
-            fit = fit_ellipsoid_noisy(dense)
+            fit = fit_ellipsoid_noisy(dense, plant_noise.sigma if plant_noise else None)
         except TraitError as err:
-            keep["note"] = f"{keep['note']}; {err}" if "note" in keep else str(err)
+            notes.append(str(err))
         else:
             out["volume_ellipsoid"], out["noise_sigma"] = fit.volume, fit.sigma
+            if fit.sigma_given:
+                notes.append(f"ellipsoid noise sigma = the plant's ({plant_noise.source})")
+            elif plant_noise:
+                notes.append(f"ellipsoid noise sigma fitted to the grain (the plant's {plant_noise.sigma:.3g}, "
+                             f"{plant_noise.source}, is below the fit's resolution)")
+            else:
+                notes.append("ellipsoid noise sigma fitted to the grain (no leaf gave one)")
             if fit.residual <= ELLIPSOID_MAX_MISFIT:
                 out["volume"] = fit.volume
             else:
-                keep["note"] = f"ellipsoid misfit {fit.residual:.2f}; volume = alpha solid"
+                notes.append(f"ellipsoid misfit {fit.residual:.2f}; volume = alpha solid")
+        if notes:
+            keep["note"] = "; ".join(notes)
     return out
 
 
@@ -142,8 +186,12 @@ def _walk(points: np.ndarray) -> Dict[str, float]:
 
 
 def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int = 0,
-                   voxel_cm: Optional[float] = None) -> Dict[str, object]:
-    """One trait-table row (dict keyed by COLUMNS; missing figures are absent) for one organ's points [N, 3]."""
+                   voxel_cm: Optional[float] = None, plant_noise: Optional[PlantNoise] = None) -> Dict[str, object]:
+    """One trait-table row (dict keyed by COLUMNS; missing figures are absent) for one organ's points [N, 3].
+
+    plant_noise: the reconstruction's noise measured on the plant's leaves (`plant_noise`); a grain's ellipsoid
+    holds it fixed instead of fitting it to its own few points. None: the grain fits its own.
+    """
     rule = organ_rule(label)
     row = _Row(values={"id": int(instance_id), "label": str(label), "units": str(units)}, notes=[])
     raw, n_bad = finite_points(points)
@@ -176,7 +224,7 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     if spacing <= 0:
         row.notes.append("degenerate shape (coincident points)")
     elif rule in ("grain", "panicle"):
-        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw))
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw, plant_noise))
         row.attempt("area", lambda: _solid_area(pts, keep))
     elif rule == "leaf":
         line = _midrib(pts, spacing, row)
@@ -186,7 +234,7 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
         row.attempt("length", lambda: _length(pts, spacing))
         row.attempt("length_walk", lambda: _walk(pts))
     else:
-        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw))
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw, None))
         row.attempt("area", lambda: _solid_area(pts, keep))
         row.attempt("length", lambda: _length(pts, spacing))
     if "note" in keep:
@@ -201,19 +249,27 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
 def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int, str], units: str,
                 voxel_cm: Optional[float] = None, progress: bool = True,
                 notes_by_id: Optional[Dict[int, str]] = None) -> List[Dict[str, object]]:
-    """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded).
+    """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded), in id order.
+
+    The leaves are measured first; the median of their noise (`plant_noise`) goes to the grains' ellipsoid fits.
 
     notes_by_id: the instances file's own note per target (e.g. "no points: ..."), put first in the row's note.
     """
     ids = sorted(set(int(i) for i in labels_by_id) | set(int(i) for i in np.unique(instance) if i > 0))
-    rows = []
-    for tid in tqdm(ids, desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr):
-        row = compute_traits(points[instance == tid], labels_by_id.get(tid, "unknown"), units, tid, voxel_cm)
+    label = {tid: labels_by_id.get(tid, "unknown") for tid in ids}
+    leaves = [tid for tid in ids if organ_rule(label[tid]) == "leaf"]
+    # leaves first: theirs is the plant's noise
+    order = leaves + [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
+    rows: Dict[int, Dict[str, object]] = {}
+    noise: Optional[PlantNoise] = None
+    for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr)):
+        if k == len(leaves):
+            noise = plant_noise(list(rows.values()))
+        rows[tid] = compute_traits(points[instance == tid], label[tid], units, tid, voxel_cm, noise)
         given = (notes_by_id or {}).get(tid)
         if given:
-            row["note"] = "; ".join(n for n in (given, row.get("note")) if n)
-        rows.append(row)
-    return rows
+            rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
+    return [rows[tid] for tid in ids]
 
 
 def write_trait_table(instances: Path, output: Path, units: Optional[str] = None, voxel_cm: Optional[float] = None,
