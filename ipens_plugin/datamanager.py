@@ -28,6 +28,7 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 from numpy.typing import NDArray
 from torch import Tensor
 
+from ipens_plugin.fields.target_opacity import TARGET_RAYS_KEY
 from ipens_plugin.error_sampling import ErrorGuidedPixelSampler, ErrorGuidedPixelSamplerConfig
 from ipens_plugin.geometry.boxes import common_view_box
 from ipens_plugin.segmenters.base import FrameLabels
@@ -115,6 +116,8 @@ class IPENSDataManager(VanillaDataManager[PathNamingDataset]):
                 maps.append(np.full(size_hw, NO_INFORMATION, dtype=np.int16))
         self.train_masks = torch.from_numpy(np.stack(maps)).to(self.device)
         self.mask_target_ids = [int(t) for t in target_ids]
+        if isinstance(self.train_pixel_sampler, ErrorGuidedPixelSampler):
+            self.train_pixel_sampler.set_target_masks(self.train_masks)
 
     def camera_labels(self, image_index: int) -> Tensor:
         """[H, W] channel map of training image `image_index` (all -1 before masks are attached)."""
@@ -126,6 +129,9 @@ class IPENSDataManager(VanillaDataManager[PathNamingDataset]):
 
     def next_train(self, step: int) -> Tuple[RayBundle, Dict]:
         ray_bundle, batch = super().next_train(step)
+        if self.train_masks is not None:
+            camera, y, x = batch["indices"].long().to(self.train_masks.device).unbind(-1)
+            batch[TARGET_RAYS_KEY] = self.train_masks[camera, y, x] > 0
         self._last_train_batch = batch
         return ray_bundle, batch
 

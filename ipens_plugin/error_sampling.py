@@ -5,7 +5,8 @@ floor converge in a fraction of that, while leaves and stems one to three pixels
 stay half transparent. A per-image map of recent photometric error over small tiles
 (the idea of Instant-NGP's error map) lets a share of every batch be drawn where the
 error is, so thin organs get many more rays; the rest stays uniform, so no pixel is
-forgotten and the map keeps learning where the error has gone.
+forgotten and the map keeps learning where the error has gone. When the targets' masks are
+known before training, another share comes from their pixels (`target_sampling.py`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from typing import Dict, Optional, Type, Union
 import torch
 from nerfstudio.data.pixel_samplers import PixelSampler, PixelSamplerConfig
 from torch import Tensor
+
+from ipens_plugin.target_sampling import TargetPixels
 
 
 class ErrorMap:
@@ -49,13 +52,19 @@ class ErrorMap:
 
 @dataclass
 class ErrorGuidedPixelSamplerConfig(PixelSamplerConfig):
-    """A pixel sampler that draws `error_fraction` of each batch from the error map, the rest uniformly."""
+    """A pixel sampler that draws `error_fraction` of each batch from the error map, `target_fraction` from the
+    targets' masked pixels (when masks are attached before training), the rest uniformly."""
 
     _target: Type = field(default_factory=lambda: ErrorGuidedPixelSampler)
     error_fraction: float = 0.5
     """Share of each batch drawn in proportion to recent error (0: nerfstudio's uniform sampler)."""
     tile_px: int = 4
     """Edge of an error-map tile, in pixels of the training images."""
+    target_fraction: float = 0.25
+    """Share of each batch drawn from the prompted targets' masked pixels, every target alike, when the masks
+    exist before training (`masks` and `sam2` segmenters); 0: none."""
+    target_dilation_px: int = 2
+    """The targets' masks are grown by this many pixels before drawing from them (their outline is learned too)."""
 
 
 class ErrorGuidedPixelSampler(PixelSampler):
@@ -74,6 +83,15 @@ class ErrorGuidedPixelSampler(PixelSampler):
         self.error_map: Optional[ErrorMap] = None
         self._image_idx: Optional[Tensor] = None
         self._batch_position: Optional[Tensor] = None
+        self.target_pixels: Optional[TargetPixels] = None
+
+    def set_target_masks(self, channel_maps: Optional[Tensor]) -> None:
+        """Draw `target_fraction` of each later batch from these masks' targets ([I, H, W] channel maps in camera
+        order, docs of `TargetPixels`); None stops it."""
+        pixels = None
+        if channel_maps is not None and self.config.target_fraction > 0:
+            pixels = TargetPixels(channel_maps, self.config.target_dilation_px)
+        self.target_pixels = pixels if pixels is not None and len(pixels) else None
 
     def sample(self, image_batch: Dict) -> Dict:
         image_idx = image_batch["image_idx"].cpu()
@@ -106,8 +124,17 @@ class ErrorGuidedPixelSampler(PixelSampler):
         mask: Optional[Tensor] = None,
         device: Union[torch.device, str] = "cpu",
     ) -> Tensor:
-        if mask is not None or self.error_map is None or self.config.error_fraction <= 0:
+        if mask is not None or self.error_map is None:
             return super().sample_method(batch_size, num_images, image_height, image_width, mask, device)
+        parts = []
+        if self.target_pixels is not None and self._batch_position is not None:
+            on_targets = self.target_pixels.sample(int(round(batch_size * self.config.target_fraction)))
+            on_targets = on_targets[on_targets[:, 0] < len(self._batch_position)]
+            on_targets[:, 0] = self._batch_position[on_targets[:, 0]]
+            parts.append(on_targets[on_targets[:, 0] >= 0])  # images outside the cached batch are skipped
         n_error = int(round(batch_size * self.config.error_fraction))
-        uniform = super().sample_method(batch_size - n_error, num_images, image_height, image_width, None, device)
-        return torch.cat([uniform, self.error_map.sample(n_error).to(device)])
+        if n_error > 0:
+            parts.append(self.error_map.sample(n_error))
+        n_uniform = batch_size - sum(len(part) for part in parts)
+        uniform = super().sample_method(n_uniform, num_images, image_height, image_width, None, device)
+        return torch.cat([uniform] + [part.to(device) for part in parts])

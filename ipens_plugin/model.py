@@ -5,7 +5,8 @@ it for a CPU, with plane fields built in place of nerfacto's hash-grid field and
 networks (`field_backend="planes"`; no hash grid is built, so its settings are unused
 there). The model adds:
 - `object_aabb`, the plant's box in the training frame (from the datamanager, see
-  `geometry/boxes.py`): the mask grid's default region and the plane field's fine region;
+  `geometry/boxes.py`): the mask grid's default region, the plane field's fine region and
+  where training adds exploring samples (`fields/box_sampling.py`);
 - `mask_grid`, saved in the checkpoint, filled by lifting (see `lifting/lift.py`);
 - `sample_weights`, the no-grad density pass lifting and export need (no colour MLP);
 - per-ray mask outputs `ipens_masks` [R, N] and `ipens_instances` (an RGB view of the
@@ -17,6 +18,7 @@ there). The model adds:
 from __future__ import annotations
 
 import contextlib
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterator, Literal, Optional, Tuple, Type
 
@@ -28,11 +30,13 @@ from torch import Tensor
 
 from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
+from ipens_plugin.fields.box_sampling import BoxExploringProposalSampler
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
 from ipens_plugin.formats.palette import instance_colours
 from ipens_plugin.lifting.grid import MaskGrid
 from ipens_plugin.lifting.lift import assign_instances, render_masks
-from ipens_plugin.surface.box_depth import in_box_median_depth
+from ipens_plugin.fields.target_opacity import TARGET_RAYS_KEY, target_opacity_loss
+from ipens_plugin.surface.box_depth import in_box_median_depth, in_box_opacity
 
 
 @dataclass
@@ -58,6 +62,12 @@ class IPENSModelConfig(NerfactoModelConfig):
     """Resolutions of each proposal network's planes over the object box."""
     proposal_density_grid_resolution: int = 0
     """Voxels per side of each proposal network's log-density grid over the object box (0: none)."""
+    num_box_samples_per_ray: int = 0
+    """Stratified samples added, while training, where each ray crosses the plant's box, so the field finds
+    organs its proposal network has not learned yet (fields/box_sampling.py; 0: nerfacto's sampling)."""
+    target_opacity_loss_mult: float = 0.0
+    """Weight of the loss that makes rays on the targets' masks opaque inside the plant's box, when the masks
+    exist before training (fields/target_opacity.py; 0: none)."""
     mask_grid_resolution: int = 128
     """Voxels per side of the N-channel mask grid."""
     mask_score_threshold: float = 0.0
@@ -73,7 +83,7 @@ class IPENSModel(NerfactoModel):
         object_aabb = self.kwargs["metadata"].get(OBJECT_AABB_KEY, self.scene_box.aabb)
         self.register_buffer("object_aabb", torch.as_tensor(object_aabb).detach().clone().float())
         fields = self._plane_fields() if self.config.field_backend == "planes" else contextlib.nullcontext()
-        with no_lpips_download(), fields:
+        with no_lpips_download(), fields, self._box_exploring_sampler():
             super().populate_modules()
         self.mask_grid = MaskGrid(self.config.mask_grid_resolution, self.object_aabb)
         self._captured: Optional[Tuple[Tensor, RaySamples]] = None
@@ -122,6 +132,19 @@ class IPENSModel(NerfactoModel):
         finally:
             nerfacto_module.NerfactoField, nerfacto_module.HashMLPDensityField = original
 
+    @contextlib.contextmanager
+    def _box_exploring_sampler(self) -> Iterator[None]:
+        """While nerfacto builds its modules, its proposal sampler is one that also samples the plant's box
+        when training (`num_box_samples_per_ray`); the same stand-in as `_plane_fields`."""
+        original = nerfacto_module.ProposalNetworkSampler
+        nerfacto_module.ProposalNetworkSampler = functools.partial(
+            BoxExploringProposalSampler, box_aabb=self.object_aabb, num_box_samples=self.config.num_box_samples_per_ray
+        )
+        try:
+            yield
+        finally:
+            nerfacto_module.ProposalNetworkSampler = original
+
     def _capture_final_samples(self, _module: torch.nn.Module, _args: tuple, kwargs: dict, _output: Tensor) -> None:
         """Keep the weights nerfacto renders with, so masks and box depths reuse them instead of a second pass."""
         if not self.training and (self._renders_masks or self.surface_box is not None):
@@ -159,6 +182,16 @@ class IPENSModel(NerfactoModel):
             outputs["box_depth"] = depth[:, None]
             outputs["box_accumulation"] = opacity[:, None]
         return outputs
+
+    def get_loss_dict(self, outputs: Dict[str, Any], batch: Dict[str, Any], metrics_dict: Optional[Dict] = None):
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.training and self.config.target_opacity_loss_mult > 0 and TARGET_RAYS_KEY in batch:
+            ray_samples = outputs["ray_samples_list"][-1]
+            opacity = in_box_opacity(outputs["weights_list"][-1][..., 0], ray_samples.frustums.get_positions(),
+                                     self.object_aabb)
+            loss_dict["target_opacity_loss"] = self.config.target_opacity_loss_mult * target_opacity_loss(
+                opacity, batch[TARGET_RAYS_KEY].to(opacity.device))
+        return loss_dict
 
     def instance_rgb(self, rgb: Tensor, masks: Tensor) -> Tensor:
         """Each ray in its instance's colour over a dimmed render; rays of no target stay dimmed."""

@@ -32,7 +32,7 @@ from ipens_plugin.legacy_config import upgrade_pipeline_state
 from ipens_plugin.lifting.lift import LiftingConfig, RayChunk, VoteAccumulator, lift_sgd
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.segmenters.base import FrameLabels, Segmenter
-from ipens_plugin.segmenters.choose import SegmenterName, check_segmenter_inputs, make_segmenter
+from ipens_plugin.segmenters.choose import SegmenterName, check_segmenter_inputs, make_segmenter, segmenter_class
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.segmenters.mask_cache import MaskCache, mask_cache_key_parts
 from ipens_plugin.segmenters.residual import ResidualConfig
@@ -310,6 +310,14 @@ class IPENSPipeline(VanillaPipeline):
             f"[bold]IPENS[/bold]: lifted {n_targets} targets into a {resolution}^3 grid "
             f"({lifting.method}) in {time.perf_counter() - start:.1f} s"
         )
+
+    def segment_before_training(self) -> bool:
+        """Segment the prompts now and attach the masks when the segmenter needs no field (`masks`, `sam2`), so
+        that training draws part of its rays on the targets (target_sampling.py); False when it cannot."""
+        if self.prompts is None or segmenter_class(self.config.segmenter).depends_on_field:
+            return False
+        self.datamanager.attach_masks(self.segment(self.prompts), self.prompts.ids)
+        return True
 
     def segment_and_lift(self, prompts: Optional[PromptSet] = None, progress: Optional[ProgressFn] = None) -> None:
         """Segment every frame from `prompts` (default: the prompts file), attach the masks, lift them."""

@@ -125,6 +125,8 @@ class IPENSTrainer(Trainer):
 
     def train(self) -> None:
         if not self.field_is_trained:
+            if self.pipeline.segment_before_training():
+                CONSOLE.print("[bold]IPENS[/bold]: training draws part of its rays on the targets' masks")
             super().train()
             return
         CONSOLE.print(f"[bold]IPENS[/bold]: loaded a trained field (step {self._start_step - 1}); lifting only")

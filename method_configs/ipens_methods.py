@@ -104,6 +104,8 @@ def ipens_lite_trainer_config() -> IPENSTrainerConfig:
                 num_proposal_iterations=1,
                 num_proposal_samples_per_ray=(64,),
                 num_nerf_samples_per_ray=24,
+                num_box_samples_per_ray=8,
+                target_opacity_loss_mult=0.001,
                 proposal_warmup=1000,
                 proposal_weights_anneal_max_num_iters=500,
                 eval_num_rays_per_chunk=1 << 13,

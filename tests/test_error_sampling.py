@@ -3,6 +3,7 @@
 import torch
 
 from ipens_plugin.error_sampling import ErrorGuidedPixelSamplerConfig, ErrorMap
+from ipens_plugin.target_sampling import TargetPixels
 
 
 def test_error_map_draws_where_the_error_is():
@@ -66,3 +67,39 @@ def test_images_of_different_sizes_are_sampled_uniformly():
     small = drawn[drawn[:, 0] == 0]
     assert len(small) > 0 and small[:, 1].max() < 8 and small[:, 2].max() < 10
     sampler.record_errors(drawn, torch.ones(len(drawn)))  # nothing to record into, and no error
+
+
+def _two_targets(num_images=3, height=40, width=60):
+    """Channel maps: target 1 a 2x2 speck on image 1, target 2 a large block on every image, a frame without masks."""
+    maps = torch.zeros(num_images, height, width, dtype=torch.int16)
+    maps[1, 10:12, 30:32] = 1
+    maps[:, 20:40, 0:40] = 2
+    maps[2] = -1
+    return maps
+
+
+def test_target_pixels_give_a_speck_as_many_rays_as_a_block():
+    maps = _two_targets()
+    drawn = TargetPixels(maps, dilation_px=1).sample(4000, generator=torch.Generator().manual_seed(0))
+    near_speck = (drawn[:, 0] == 1) & (drawn[:, 1] >= 9) & (drawn[:, 1] <= 12) & (drawn[:, 2] >= 29) & (drawn[:, 2] <= 32)
+    assert 0.45 < near_speck.float().mean() < 0.55  # 4 px (16 with the dilation) against 2 400 px
+    in_block = (drawn[:, 1] >= 19) & (drawn[:, 2] <= 40)
+    assert bool((near_speck | in_block).all())
+    assert not bool((drawn[:, 0] == 2).any())  # a frame without masks gives none
+
+
+def test_sampler_draws_its_target_share_on_the_masks_through_the_shuffled_cache():
+    sampler = ErrorGuidedPixelSamplerConfig(error_fraction=0.0, target_fraction=0.5, target_dilation_px=0).setup(
+        num_rays_per_batch=2000)
+    batch = {"image": torch.zeros(3, 40, 60, 3), "image_idx": torch.tensor([2, 0, 1])}
+    maps = _two_targets()
+    sampler.sample(batch)
+    sampler.set_target_masks(maps)
+    drawn = sampler.sample(batch)["indices"]
+    assert len(drawn) == 2000
+    on_speck = (drawn[:, 0] == 1) & (drawn[:, 1] >= 10) & (drawn[:, 1] < 12) & (drawn[:, 2] >= 30) & (drawn[:, 2] < 32)
+    assert 0.2 < on_speck.float().mean() < 0.3  # half the batch on the targets, half of that on the speck
+    sampler.set_target_masks(None)
+    drawn = sampler.sample(batch)["indices"]
+    on_speck = (drawn[:, 0] == 1) & (drawn[:, 1] >= 10) & (drawn[:, 1] < 12) & (drawn[:, 2] >= 30) & (drawn[:, 2] < 32)
+    assert on_speck.float().mean() < 0.01

@@ -7,7 +7,7 @@ segmenter needs the trained field (`views`, asked for only then).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Literal, Optional
+from typing import Callable, Literal, Optional, Type
 
 from ipens_plugin.segmenters.base import Segmenter
 from ipens_plugin.segmenters.sam2 import SAM2Options, SAM2Segmenter, find_checkpoint
@@ -30,6 +30,19 @@ def check_segmenter_inputs(name: SegmenterName, masks_dir: Optional[Path], sam2:
         masks_folder(masks_dir)
     if name == "sam2":
         find_checkpoint(sam2.config, sam2.checkpoint)
+
+
+def segmenter_class(name: SegmenterName) -> Type[Segmenter]:
+    """The class `name` builds (its `depends_on_field` says whether its masks can exist before training)."""
+    if name == "masks":
+        from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
+
+        return PrecomputedMasksSegmenter
+    if name == "sam2":
+        return SAM2Segmenter
+    from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
+
+    return WeightFreeSegmenter
 
 
 def make_segmenter(

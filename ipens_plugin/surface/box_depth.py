@@ -15,6 +15,12 @@ import torch
 from torch import Tensor
 
 
+def in_box_opacity(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tensor:
+    """[R] sum of the rendering weights `weights` [R, S] of the samples at `positions` [R, S, 3] inside `aabb` [2, 3]."""
+    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
+    return (weights * inside).sum(dim=-1)
+
+
 def in_box_median_index(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
     """(index [R, 1], opacity [R]): each ray's sample where the weights of its samples inside `aabb` [2, 3]
     reach half their sum, and that sum. `weights` [R, S], `positions` [R, S, 3], same frame as `aabb`."""
