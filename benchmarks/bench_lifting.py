@@ -1,5 +1,9 @@
 """Lifting into the N-channel grid: 3D accuracy per class and speed, on generated rice and wheat.
 
+The ground-truth-mask rows train their field with those masks, as `ns-train ... --pipeline.segmenter
+masks` does (rays drawn on the targets, their opacity in the plant's box; docs/how-it-works.md "Training");
+the weight-free rows use a field trained without masks, as the weight-free segmenter's runs do.
+
 Accuracy follows the paper's protocol: the exported point cloud is labelled by IPENS and,
 independently, by the truth (each exported point takes the instance of the nearest
 ground-truth surface sample within 0.5 cm, else none); IoU, precision, recall and F1 are
@@ -29,13 +33,13 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
-from trained_scene import trained_pipeline
+from trained_scene import scene, trained_pipeline
 from ipens_plugin.surface.refine import DepthRefinement
 from ipens_plugin.evaluation.evaluate import load_truth, load_truth_meta
 from ipens_plugin.surface.export import collect_instance_points
 from ipens_plugin.evaluation.metrics import class_scores, instance_scores, transfer_labels
 from ipens_plugin.pipeline import IPENSPipeline, rays_through_box
-from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts
+from ipens_plugin.formats.prompts import FramePrompt, PromptSet, TargetPrompts, load_prompts, save_prompts
 from ipens_plugin.formats.label_images import read_label_png
 
 PAPER_CLASSES = {"rice": ("grain", "leaf", "stem"), "wheat": ("panicle", "leaf", "stem")}
@@ -150,20 +154,25 @@ def run_scene(
 ) -> None:
     scene_args = dict(SCENES[name])
     species = scene_args.pop("species")
-    pipeline, data = trained_pipeline(species, steps=steps, **scene_args)
+    data = scene(species, **scene_args)
     classes, _, _ = load_truth_meta(data)
     print(f"\n{name}: {data.name}")
     if not only_weightfree:
-        run_ground_truth_masks(pipeline, data, classes, skip_timing, refine_min_gain)
+        everything = prompts_for_all_instances(data, classes)
+        prompts_path = data / "all-instances-prompts.json"
+        save_prompts(prompts_path, everything)
+        pipeline, _ = trained_pipeline(species, steps=steps, masks_prompts=prompts_path, **scene_args)
+        run_ground_truth_masks(pipeline, data, everything, skip_timing, refine_min_gain)
     if not skip_weightfree:
+        pipeline, _ = trained_pipeline(species, steps=steps, **scene_args)
         run_weightfree(pipeline, data, species, {"width": scene_args["width"], "height": scene_args["height"]})
 
 
 def run_ground_truth_masks(
-    pipeline: IPENSPipeline, data: Path, classes: Dict[int, str], skip_timing: bool, refine_min_gain: float = 0.0
+    pipeline: IPENSPipeline, data: Path, everything: PromptSet, skip_timing: bool, refine_min_gain: float = 0.0
 ) -> None:
-    """The masks segmenter fed ground-truth masks of every instance, then (unless skipped) the speed figures."""
-    everything = prompts_for_all_instances(data, classes)
+    """The masks segmenter fed ground-truth masks of every instance (`everything`, the prompts the field was
+    trained with, as `ns-train --pipeline.segmenter masks` trains), then (unless skipped) the speed figures."""
     pipeline.config.segmenter = "masks"
     pipeline.config.masks_dir = data / "gt" / "masks"
     pipeline.segment_and_lift(everything)
