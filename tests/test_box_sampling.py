@@ -27,6 +27,7 @@ def _concentrated_density(positions: torch.Tensor) -> torch.Tensor:
 
 
 def test_rays_through_the_box_get_their_samples_there_and_keep_the_others():
+    torch.manual_seed(0)  # nerfstudio's samplers jitter: a fixed draw keeps the proposal's own samples fixed
     rays = _rays()
     sampler = ProposalNetworkSampler(num_proposal_samples_per_ray=(64,), num_nerf_samples_per_ray=24,
                                      num_proposal_network_iterations=1)
