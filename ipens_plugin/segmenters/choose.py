@@ -57,12 +57,9 @@ def make_segmenter(
 
     SAM2Segmenter looks its checkpoint up itself, so a missing one still fails here, once.
     """
+    cls = segmenter_class(name)
     if name == "masks":
-        from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
-
-        return PrecomputedMasksSegmenter(masks_folder(masks_dir), unknown_ids="drop")
+        return cls(masks_folder(masks_dir), unknown_ids="drop")
     if name == "sam2":
         return SAM2Segmenter.from_options(sam2, device=device)
-    from ipens_plugin.segmenters.weightfree.segmenter import WeightFreeSegmenter
-
-    return WeightFreeSegmenter(views(), weightfree)
+    return cls(views(), weightfree)

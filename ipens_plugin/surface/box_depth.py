@@ -15,17 +15,22 @@ import torch
 from torch import Tensor
 
 
+def in_box_weights(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tensor:
+    """[R, S] the rendering weights `weights` [R, S] of the samples at `positions` [R, S, 3] inside `aabb` [2, 3],
+    0 for those outside."""
+    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
+    return weights * inside
+
+
 def in_box_opacity(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tensor:
     """[R] sum of the rendering weights `weights` [R, S] of the samples at `positions` [R, S, 3] inside `aabb` [2, 3]."""
-    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
-    return (weights * inside).sum(dim=-1)
+    return in_box_weights(weights, positions, aabb).sum(dim=-1)
 
 
 def in_box_median_index(weights: Tensor, positions: Tensor, aabb: Tensor) -> Tuple[Tensor, Tensor]:
     """(index [R, 1], opacity [R]): each ray's sample where the weights of its samples inside `aabb` [2, 3]
     reach half their sum, and that sum. `weights` [R, S], `positions` [R, S, 3], same frame as `aabb`."""
-    inside = ((positions >= aabb[0]) & (positions <= aabb[1])).all(dim=-1)
-    box_weights = weights * inside
+    box_weights = in_box_weights(weights, positions, aabb)
     opacity = box_weights.sum(dim=-1)
     cumulative = torch.cumsum(box_weights, dim=-1)
     half = (0.5 * opacity)[:, None]

@@ -88,9 +88,14 @@ FINE_COMPONENTS, FINE_NEAREST = 2400, 24
 grain read 2.2 % small on 300 (1.7 % at 150 points) and 0.9 % on 600."""
 _FINE_COMPONENTS = _fibonacci_sphere(FINE_COMPONENTS)
 ELLIPSOID_FTOL = 1e-6
+"""L-BFGS stops when the likelihood improves by less than this relative amount (2e-9 gave the same volumes, 5x slower)."""
 MAX_FIT_POINTS = 4000
 """The first fit runs on at most this many points (a clean 20 000-point grain took 8.6 s on all of them)."""
-"""L-BFGS stops when the likelihood improves by less than this relative amount (2e-9 gave the same volumes, 5x slower)."""
+
+
+def _component_spacing(affine: np.ndarray) -> float:
+    """Spacing of the coarse components on the ellipsoid x = A u + t (unit sphere's spacing times A's middle axis)."""
+    return float(np.sqrt(4.0 * np.pi / len(_COMPONENTS)) * np.linalg.svd(affine, compute_uv=False)[1])
 
 
 def _surface_moments(semi: np.ndarray):
@@ -224,15 +229,13 @@ def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> El
     start = evecs @ np.diag(np.sqrt(3.0 * evals / evals[-1])) @ evecs.T
     # a known sigma below the coarse components' spacing (a clean grain, measured on the moments' ellipsoid,
     # which the noise only widens) would make the mixture spiky between them: sigma is then fitted
-    start_spacing = np.sqrt(4.0 * np.pi / len(_COMPONENTS)) * np.linalg.svd(start, compute_uv=False)[1]
-    fixed = sigma is not None and sigma / scale >= start_spacing
+    fixed = sigma is not None and sigma / scale >= _component_spacing(start)
     theta = np.concatenate([start.ravel(), np.zeros(3), [np.log(sigma / scale) if fixed else np.log(0.2)]])
     sub = x
     if len(x) > MAX_FIT_POINTS:  # first fit on a subset: the likelihood costs points x components per step
         sub = x[np.random.default_rng(0).choice(len(x), MAX_FIT_POINTS, replace=False)]
     theta = _maximise(theta, sub, _COMPONENTS, None, fixed)
-    spacing = np.sqrt(4.0 * np.pi / len(_COMPONENTS)) * np.linalg.svd(theta[:9].reshape(3, 3), compute_uv=False)[1]
-    if np.exp(theta[12]) < spacing:  # sigma below the components' spacing: they are too coarse for the surface
+    if np.exp(theta[12]) < _component_spacing(theta[:9].reshape(3, 3)):  # sigma below the components' spacing: they are too coarse for the surface
         fine = _FINE_COMPONENTS @ theta[:9].reshape(3, 3).T + theta[9:12]
         idx = cKDTree(fine).query(x, k=FINE_NEAREST)[1]  # kept through the refit: the surface moves by ~1 %
         theta = _maximise(theta, x, _FINE_COMPONENTS, idx, fixed)
