@@ -80,7 +80,8 @@ def scores_3d(
     """Per-class scores of the export (default: `ns-export ipens-instances`'s default depth refinement; None: off),
     with `n_empty`: the class's prompted targets exported with no points."""
     truth_points, truth_instance, classes, _, _ = load_truth(data)
-    exported = collect_instance_points(pipeline.views, pipeline.model.mask_grid, stride=2, refinement=refinement)
+    exported = collect_instance_points(pipeline.views, pipeline.model.mask_grid, stride=2, refinement=refinement,
+                                       view_masks=pipeline.view_masks())
     truth_at_points = transfer_labels(exported.points, truth_points, truth_instance, tol=0.5)
     ids = sorted(set(pipeline.model.mask_grid.target_ids))
     per_class = class_scores(instance_scores(exported.instance, truth_at_points, ids), classes)

@@ -38,7 +38,7 @@ class IPENSExporter:
         if not isinstance(pipeline, IPENSPipeline):
             raise SystemExit(f"ns-export: {self.load_config} is not an IPENS run (ns-train ipens / ipens-lite)")
         return export_instances(pipeline.views, pipeline.model.mask_grid, self.settings, self.output_dir,
-                                self.overwrite)
+                                self.overwrite, pipeline.view_masks())
 
 
 

@@ -40,6 +40,7 @@ from ipens_plugin.segmenters.sam2 import SAM2Options
 from ipens_plugin.segmenters.weightfree.growth import WeightFreeConfig
 from ipens_plugin.surface.box_depth import in_box_median_points
 from ipens_plugin.surface.render_cache import RenderCache
+from ipens_plugin.surface.view_votes import ViewMasks
 from ipens_plugin.surface.views import FieldViews
 
 ProgressFn = Callable[[str, float], None]
@@ -310,6 +311,19 @@ class IPENSPipeline(VanillaPipeline):
             f"[bold]IPENS[/bold]: lifted {n_targets} targets into a {resolution}^3 grid "
             f"({lifting.method}) in {time.perf_counter() - start:.1f} s"
         )
+
+    def view_masks(self) -> Optional[ViewMasks]:
+        """The masks the grid was lifted from, for the export's vote at each point (surface/view_votes.py): those
+        of the lifted prompts (the prompts file when none were given in this process), from the mask cache or
+        segmented again; None without prompts, or when the grid holds other targets than the prompts."""
+        grid = self.model.mask_grid
+        prompts = self.prompts
+        if prompts is None and self.config.prompts is not None:
+            frames = load_dataset_frames(self.data_dir)
+            prompts = load_prompts(self.config.prompts, frames.file_paths, frames.sizes_wh)
+        if prompts is None or grid.is_empty or list(prompts.ids) != list(grid.target_ids):
+            return None
+        return ViewMasks(frame_labels=self.segment(prompts), lambdas=self.config.lifting.lambdas(grid.labels).numpy())
 
     def segment_before_training(self) -> bool:
         """Segment the prompts now and attach the masks when the segmenter needs no field (`masks`, `sam2`), so

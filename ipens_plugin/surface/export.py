@@ -10,8 +10,11 @@ stay where they were rendered, as background. A point's instance
 is the target whose grid score at the point itself (trilinear) is highest and above the
 threshold; that score is exported with it. The score at the point, not the ray's
 weight-averaged M(r): a refined point may have left the blur of weights it came from
-(onto the background behind a thin leaf, say), and its label must follow it. One point
-is kept per `dedupe_voxel` cell.
+(onto the background behind a thin leaf, say), and its label must follow it. Where the
+masks the grid was lifted from are at hand (`ViewMasks`), the score at a point that some
+masked frame sees is instead counted from the masks of the frames that see it, among the
+targets the grid lets reach it (`view_votes.py`: grid cells are coarser than a grain).
+One point is kept per `dedupe_voxel` cell.
 
 A prompted target that ends with no points, or with far fewer than its masks imply, is
 never silent: the export warns (`SparseTargetWarning`), writes a `note` for it into
@@ -35,10 +38,13 @@ from ipens_plugin.geometry.units import units_per_cm
 from ipens_plugin.lifting.grid import MaskGrid
 from ipens_plugin.lifting.lift import assign_instances
 from ipens_plugin.surface.refine import REFINE_SEARCH_CM, REFINE_STEP_CM, REFINE_VIEWS, DepthRefinement
+from ipens_plugin.surface.view_votes import VISIBLE_WITHIN_CM, ViewMasks, view_vote_scores
 from ipens_plugin.surface.views import FieldViews
 
 DEDUPE_CM = 0.05
 """One exported point per cell of this edge (cm): frames see the same surface many times."""
+GRID_FLOOR_MARGIN = 1e-3
+"""A grid score this far above its floor -lambda means some ray of the target voted near the point (float16 scores)."""
 FEW_POINTS_FRACTION = 0.1
 """A target has few points when its points per masked surface pixel fall below this fraction of the median
 target's: organs of any size keep roughly the same ratio, one the lifting or the box lost does not."""
@@ -164,8 +170,10 @@ def collect_instance_points(
     score_threshold: float = 0.0,
     dedupe_voxel: float = 0.05,
     refinement: Optional[DepthRefinement] = None,
+    view_masks: Optional[ViewMasks] = None,
 ) -> InstancePoints:
-    """Surface points of every frame inside the grid's box, labelled with the grid; one per `dedupe_voxel` cell."""
+    """Surface points of every frame inside the grid's box, labelled with the grid, or with `view_masks` by the
+    views that see them (`point_scores`); one per `dedupe_voxel` cell."""
     if grid.is_empty:
         raise ValueError("export: the model's mask grid is empty; run lifting first (ns-train with --pipeline.prompts)")
     target_ids = np.asarray([0] + grid.target_ids, dtype=np.int32)
@@ -178,8 +186,8 @@ def collect_instance_points(
         picked = np.split(claimable, np.cumsum([len(points) for points in surface.points])[:-1])
         surface = refine_surface_points(views, surface, refinement, grid.aabb, picked)
     all_points = np.concatenate(surface.points)
-    training = dataset_to_training_points(torch.from_numpy(all_points), views.transform_3x4, views.scale)
-    channel, best = assign_instances(grid.query(training.float().to(grid.aabb.device)).float().cpu(), score_threshold)
+    scores = point_scores(views, grid, all_points, surface, view_masks)
+    channel, best = assign_instances(torch.from_numpy(scores), score_threshold)
     keys = np.floor(all_points / dedupe_voxel).astype(np.int64)
     _, keep = np.unique(keys, axis=0, return_index=True)
     keep.sort()
@@ -190,6 +198,26 @@ def collect_instance_points(
         score=best.numpy().astype(np.float32)[keep],
         target_ids=list(grid.target_ids),
     )
+
+
+def point_scores(
+    views: FieldViews, grid: MaskGrid, points: np.ndarray, surface: SurfacePoints, view_masks: Optional[ViewMasks]
+) -> np.ndarray:
+    """[P, N] score of every target at dataset-frame `points`: the grid's, or with `view_masks` the views' vote
+    (`view_votes.py`) at points some masked frame sees, for the targets whose grid score there is above its
+    floor -lambda (a ray of theirs reached the point's cell); others keep -lambda."""
+    training = dataset_to_training_points(torch.from_numpy(points), views.transform_3x4, views.scale)
+    grid_scores = grid.query(training.float().to(grid.aabb.device)).float().cpu().numpy()
+    if view_masks is None:
+        return grid_scores
+    per_cm, _ = units_per_cm(views.frames.units)
+    lambdas = np.asarray(view_masks.lambdas, np.float32)[None]
+    voted, seen = view_vote_scores(points, views.frames.c2w, views.frames.intrinsics, view_masks.frame_labels,
+                                   surface.occluder_z_depth, surface.stride, grid.target_ids, lambdas[0],
+                                   VISIBLE_WITHIN_CM * per_cm)
+    reachable = grid_scores > -lambdas + GRID_FLOOR_MARGIN
+    scores = np.where(reachable, voted, -lambdas)
+    return np.where(seen[:, None] > 0, scores, grid_scores)
 
 
 def sparse_target_notes(
@@ -227,9 +255,11 @@ def sparse_target_notes(
 
 
 def export_instances(
-    views: FieldViews, grid: MaskGrid, settings: ExportSettings, out_dir: Path, overwrite: bool = False
+    views: FieldViews, grid: MaskGrid, settings: ExportSettings, out_dir: Path, overwrite: bool = False,
+    view_masks: Optional[ViewMasks] = None,
 ) -> InstancePoints:
-    """Collect the labelled points of a lifted model and write them as an instance export (docs/formats.md §4).
+    """Collect the labelled points of a lifted model and write them as an instance export (docs/formats.md §4);
+    with `view_masks` (`IPENSPipeline.view_masks`) points are labelled by the views that see them.
 
     The one export path: `ns-export ipens-instances`, `ipens-traits` and the viewer's Export button call it.
     """
@@ -242,6 +272,7 @@ def export_instances(
         score_threshold=settings.score_threshold,
         dedupe_voxel=DEDUPE_CM * per_cm,
         refinement=settings.refinement(per_cm),
+        view_masks=view_masks,
     )
     n_points = [int((instances.instance == tid).sum()) for tid in grid.target_ids]
     max_scores = grid.scores.float().amax(dim=(1, 2, 3)).cpu().tolist()

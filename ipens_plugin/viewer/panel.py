@@ -439,7 +439,8 @@ class IPENSViewerPanel(ViewerElement, ViewerControl):
             raise FileExistsError(f"{out} holds files; tick 'Replace existing export' to replace it")
         self._show_progress("Export: rendering frames, refining depths, writing instances", 0.1)
         with self._model_lock():
-            instances = export_instances(self._pipeline.views, grid, ExportSettings(), out, overwrite=overwrite)
+            instances = export_instances(self._pipeline.views, grid, ExportSettings(), out, overwrite=overwrite,
+                                         view_masks=self._pipeline.view_masks())
         self._show_progress("Export: traits", 0.8)
         write_trait_table(out / "instances.ply", out / "traits.csv", overwrite=True, progress=False)
         self._say(f"Export done: {instances.summary()}; instances and traits.csv in {out}")
