@@ -69,6 +69,20 @@ def test_interior_hole_does_not_widen_the_slab_width() -> None:
     assert areas.sum() == pytest.approx(24.0, rel=0.06)
 
 
+def test_noisy_tapering_blade_area_is_not_read_large() -> None:
+    # a 0.6-wide blade tapering to its tip under 1 mm noise: judged by its own noisy width, a slab was kept when it
+    # read wide and counted by its points when it read narrow, and the area read a median 7 % large
+    errors = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        x, y = rng.random(12000) * 20.0, rng.uniform(-0.3, 0.3, 12000)
+        pts = np.stack([x, y], 1)[np.abs(y) < 0.3 * (1.0 - x / 20.0) ** 0.6]
+        noisy = pts + rng.normal(scale=0.1, size=pts.shape)
+        _, areas, _ = robust_section_widths(noisy, pts, sigma=0.1, n_sections=50, min_points=20)
+        errors.append(areas.sum() / (0.6 * 20.0 / 1.6) - 1.0)
+    assert abs(np.median(errors)) < 0.03
+
+
 def test_side_extent_takes_the_noise_blur_out_of_the_rim() -> None:
     rng = np.random.default_rng(12)
     for sigma in (0.0, 0.1, 0.3):

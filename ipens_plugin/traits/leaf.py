@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Optional, Tuple
 
 import numpy as np
-from scipy.ndimage import median_filter
+from scipy.ndimage import median_filter, uniform_filter1d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import factorized
@@ -281,6 +281,13 @@ RIM_QUANTILE = 0.9
 """Each side of a slab is measured at the 90 % quantile of its points' distances from the slab's middle."""
 
 
+JUDGE_MIN_SLABS = 6
+"""From 6 slabs on, a slab is judged reliable by the mean width of it and its neighbours, not by its own width alone:
+judged by its own noisy width, a slab that read wide kept that width and one that read narrow was counted by its points
+at a neighbour's density, so noisy blades read large (generated leaves, area under 1 mm noise 2.6 -> 1.9 % median
+|error|, 2 mm 8.4 -> 4.1 %). Fewer slabs keep their own width: there the neighbours are distant parts of the blade."""
+
+
 FAR_RIM_ROUNDS = 3
 """Rounds of re-solving each side with the other side's extent: a narrow blade under noise (2 mm on a 1 cm rice blade)
 has its far rim within a few sigma of the middle; three rounds move the extents by under 0.1 %."""
@@ -355,8 +362,9 @@ def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.
     Sections are slabs perpendicular to the PCA axis of `axis_uv`; a slab's width is the sum of its two
     sides' extents from the 90 % quantile of their distances, corrected for in-plane noise of standard
     deviation `sigma` (`_slab_extents`), where the extreme points of the paper's min/max grow with the
-    noise and the variance grows with interior holes. A slab's area is W x step where W is at least
-    `reliable_fraction` of the widest; narrower slabs (a tapering tip, where the width changes within the slab, or the noise blurred past an end) take
+    noise and the variance grows with interior holes. A slab's area is W x step where the mean width of it and its
+    two neighbours is at least `reliable_fraction` of the largest such mean; narrower slabs (a tapering tip, where the
+    width changes within the slab, or the noise blurred past an end) take
     the area of their points at the density (points per unit area) of the nearest reliable slab, so
     no point's area is lost and one-sided density changes are followed. Slabs with fewer than
     `min_points` points get width 0.
@@ -372,7 +380,8 @@ def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.
     counts = np.bincount(bins, minlength=n_sections).astype(np.float64)
     widths = _slab_extents(b, bins, counts, sigma, min_points)
     areas = widths * step
-    good = np.flatnonzero((widths > 0) & (widths >= reliable_fraction * widths.max()))
+    judged = uniform_filter1d(widths, size=3, mode="mirror") if n_sections >= JUDGE_MIN_SLABS else widths
+    good = np.flatnonzero((widths > 0) & (judged >= reliable_fraction * judged.max()))
     if len(good):
         density = counts[good] / areas[good]
         bad = np.setdiff1d(np.arange(n_sections), good)
