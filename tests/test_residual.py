@@ -144,3 +144,15 @@ def test_organs_thinner_than_the_kernel_are_kept_specks_are_not():
     leaf[10:30, 10:30] = 1
     leaf[30:50, 19:21] = 1  # a 2-px tip on the blade
     assert residual_binary(leaf, 5)[30:50, 19:21].all()
+
+
+def test_every_piece_of_a_stem_crossed_by_a_leaf_is_kept():
+    """A 2-px stem that a leaf in front cuts into three pieces: each piece is larger than the kernel, though
+    thinner, so it stays (an opening by reconstruction kept only the largest); a 2x2 speck still goes."""
+    stem = np.zeros((240, 320), dtype=np.uint8)
+    for top, bottom in ((20, 80), (90, 150), (160, 220)):
+        stem[top:bottom, 150:152] = 1
+    stem[5:7, 5:7] = 1
+    kept = residual_binary(stem, 3)
+    assert kept[20:220, 150:152].sum() == stem[20:220, 150:152].sum()
+    assert not kept[5:7, 5:7].any()

@@ -5,11 +5,15 @@ opening (erode, then dilate) then removes specks the segmenter left in the backg
 Both use a k x k ones kernel (k = 5 in the paper). All arrays are in pixels of the
 image they came from; nothing is resized here.
 
-The opening is by reconstruction: a connected part of the closed mask that the opening
-leaves any pixel of is kept whole, and so is the target's largest part. A plain opening
-also erases every organ thinner than k pixels: at 300x400 px (k = 3) it deleted all 51
-grains and all 5 stems of a rice plant from perfect masks, which the export then had no
-points for. Specks, small parts away from the target, still go.
+The opening is an area opening: a connected part of the closed mask is kept whole when it
+covers at least k x k pixels (as much as the kernel; every part a plain opening leaves any
+pixel of does), and so is the target's largest part. A plain opening also erases every organ
+thinner than k pixels: at 300x400 px (k = 3) it deleted all 51 grains and all 5 stems of a
+rice plant from perfect masks, which the export then had no points for. Keeping only the parts
+that the opening leaves a pixel of (an opening by reconstruction) still lost a quarter of the
+stems' pixels and an eighth of the leaves' of that plant's perfect masks: where a leaf crosses
+in front of a stem, the stem's pieces are separate parts 2 px wide. Specks, parts smaller than
+the kernel, still go; a sliver as large as the kernel but thinner now stays.
 """
 
 from __future__ import annotations
@@ -43,7 +47,8 @@ def _kernel(kernel_size: int) -> np.ndarray:
 
 
 def residual_binary(mask: np.ndarray, kernel_size: int = DEFAULT_KERNEL_SIZE) -> np.ndarray:
-    """Algorithm 1 on one mask: binarise (> 0), close, then open by reconstruction with a k x k ones kernel.
+    """Algorithm 1 on one mask: binarise (> 0), close with a k x k ones kernel, then drop parts under k x k pixels
+    (an area opening) except the largest.
 
     Args:
         mask: [H, W] array of any numeric dtype; every value > 0 is foreground.
@@ -59,12 +64,10 @@ def residual_binary(mask: np.ndarray, kernel_size: int = DEFAULT_KERNEL_SIZE) ->
     # cv2's default border for morphology is neutral (erosion sees +inf, dilation -inf
     # outside the image), so a target touching the image edge is not eaten from outside.
     closed = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, kernel)
-    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, kernel)
     n_parts, parts, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
     if n_parts <= 1:
-        return opened > 0
-    keep = np.zeros(n_parts, dtype=bool)
-    keep[np.unique(parts[opened > 0])] = True
+        return closed > 0
+    keep = stats[:, cv2.CC_STAT_AREA] >= kernel.size
     keep[1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))] = True
     keep[0] = False
     return keep[parts]
@@ -132,4 +135,4 @@ class ResidualConfig:
         """Settings that change the output, for the mask cache."""
         if not self.enabled:
             return "residual(off)"
-        return f"residual(k={self.kernel_size if self.kernel_size is not None else 'per height'}, reconstruct)"
+        return f"residual(k={self.kernel_size if self.kernel_size is not None else 'per height'}, area opening)"
