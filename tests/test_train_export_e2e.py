@@ -171,6 +171,43 @@ print(json.dumps({
 """
 
 
+_VIEW_MASKS_CHECK = """
+import json, sys
+import numpy as np
+from nerfstudio.utils.eval_utils import eval_setup
+from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.surface.export import collect_instance_points
+
+allow_nerfstudio_checkpoints()
+_, pipeline, _, _ = eval_setup(__import__("pathlib").Path(sys.argv[1]), test_mode="test")
+grid = pipeline.model.mask_grid
+masks = pipeline.view_masks()
+by_views = collect_instance_points(pipeline.views, grid, stride=2, view_masks=masks)
+by_grid = collect_instance_points(pipeline.views, grid, stride=2)
+print(json.dumps({
+    "grid_targets": grid.target_ids,
+    "frames": sorted(int(i) for i in masks.frame_labels),
+    "lambdas": [float(v) for v in masks.lambdas],
+    "same_points": bool(np.array_equal(by_views.points, by_grid.points)),
+    "relabelled": float((by_views.instance != by_grid.instance).mean()),
+}))
+"""
+
+
+def test_export_reads_back_the_lifted_masks_and_votes_with_them(trained):
+    """`ns-export` loads the run alone (test mode, no prompts given): the export still finds the masks the grid was
+    lifted from (prompts file, mask cache) and labels the same points by the views that see them."""
+    _, _, _, _, config = trained
+    result = subprocess.run([sys.executable, "-c", _VIEW_MASKS_CHECK, str(config)],
+                            capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    check = json.loads(result.stdout.strip().splitlines()[-1])
+    assert check["frames"] == list(range(12))
+    assert len(check["lambdas"]) == len(check["grid_targets"]) > 0
+    assert check["same_points"]
+    assert check["relabelled"] > 0  # the views' vote is what labels them, not the grid
+
+
 def test_weightfree_segmenter_renders_inside_the_plants_box(trained):
     """The weight-free segmenter on the real trained field (own process, as a user runs it): in-box renders, labels per frame."""
     _, scene, _, _, config = trained
