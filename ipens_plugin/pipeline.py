@@ -23,7 +23,7 @@ from torch import Tensor
 from torch.cuda.amp.grad_scaler import GradScaler
 from tqdm import tqdm
 
-from ipens_plugin.datamanager import IPENSDataManagerConfig
+from ipens_plugin.datamanager import IPENSDataManagerConfig, channel_map
 from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.formats.prompts import PromptSet, load_prompts
 from ipens_plugin.geometry.boxes import box_holding_targets
@@ -90,6 +90,12 @@ def rays_through_box(origins: Tensor, directions: Tensor, aabb: Tensor) -> Tenso
     return torch.isfinite(t_min)
 
 
+def prompts_file(path: Path, data_dir: Path) -> PromptSet:
+    """The prompts file `path` read against the dataset's frames."""
+    frames = load_dataset_frames(data_dir)
+    return load_prompts(path, frames.file_paths, frames.sizes_wh)
+
+
 class IPENSPipeline(VanillaPipeline):
     """nerfstudio's VanillaPipeline plus segmentation and lifting."""
 
@@ -107,8 +113,7 @@ class IPENSPipeline(VanillaPipeline):
         self.prompts: Optional[PromptSet] = None
         data_dir = Path(config.datamanager.data or config.datamanager.dataparser.data)
         if config.prompts is not None and test_mode == "val":
-            frames = load_dataset_frames(data_dir)
-            self.prompts = load_prompts(config.prompts, frames.file_paths, frames.sizes_wh)
+            self.prompts = prompts_file(config.prompts, data_dir)
             CONSOLE.print(
                 f"[bold]IPENS[/bold]: {len(self.prompts.targets)} targets prompted on frames {self.prompts.key_frames()}"
             )
@@ -319,11 +324,12 @@ class IPENSPipeline(VanillaPipeline):
         grid = self.model.mask_grid
         prompts = self.prompts
         if prompts is None and self.config.prompts is not None:
-            frames = load_dataset_frames(self.data_dir)
-            prompts = load_prompts(self.config.prompts, frames.file_paths, frames.sizes_wh)
+            prompts = prompts_file(self.config.prompts, self.data_dir)
         if prompts is None or grid.is_empty or list(prompts.ids) != list(grid.target_ids):
             return None
-        return ViewMasks(frame_labels=self.segment(prompts), lambdas=self.config.lifting.lambdas(grid.labels).numpy())
+        channels = {index: channel_map(labels, grid.target_ids, labels.shape)
+                    for index, labels in self.segment(prompts).items()}
+        return ViewMasks(frame_channels=channels, lambdas=self.config.lifting.lambdas(grid.labels).numpy())
 
     def segment_before_training(self) -> bool:
         """Segment the prompts now and attach the masks when the segmenter needs no field (`masks`, `sam2`), so

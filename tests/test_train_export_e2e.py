@@ -186,7 +186,7 @@ by_views = collect_instance_points(pipeline.views, grid, stride=2, view_masks=ma
 by_grid = collect_instance_points(pipeline.views, grid, stride=2)
 print(json.dumps({
     "grid_targets": grid.target_ids,
-    "frames": sorted(int(i) for i in masks.frame_labels),
+    "frames": sorted(int(i) for i in masks.frame_channels),
     "lambdas": [float(v) for v in masks.lambdas],
     "same_points": bool(np.array_equal(by_views.points, by_grid.points)),
     "relabelled": float((by_views.instance != by_grid.instance).mean()),

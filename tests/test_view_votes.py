@@ -15,14 +15,14 @@ POINTS = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.3]])
 """Two points 0.3 cm apart (cm), one above the other: every camera of the orbit sees them a few pixels apart."""
 
 
-def masks_of(points_ids, c2w):
-    """Per frame, a label image with a 3x3 px blob of each (point, id) at the point's pixel."""
+def masks_of(points_channels, c2w):
+    """Per frame, a channel map with a 3x3 px blob of each (point, channel) at the point's pixel."""
     labels = {}
     for k in range(len(c2w)):
-        image = np.zeros(SIZE_HW, np.uint16)
-        for point, tid in points_ids:
+        image = np.zeros(SIZE_HW, np.int16)
+        for point, channel in points_channels:
             ((x, y),), _ = project_points(point[None], c2w[k], INTRINSICS)
-            image[int(y) - 1 : int(y) + 2, int(x) - 1 : int(x) + 2] = tid
+            image[int(y) - 1 : int(y) + 2, int(x) - 1 : int(x) + 2] = channel
         labels[k] = image
     return labels
 
@@ -33,23 +33,23 @@ def no_occluders(n):
 
 def test_each_point_takes_the_target_its_views_mark():
     c2w = orbit_c2w_gl(8, radius=30.0, height=5.0)
-    labels = masks_of([(POINTS[0], 7), (POINTS[1], 9)], c2w)
+    labels = masks_of([(POINTS[0], 1), (POINTS[1], 2)], c2w)
     scores, seen = view_vote_scores(POINTS, c2w, np.tile(INTRINSICS, (8, 1)), labels, no_occluders(8), 2,
-                                    [7, 9], np.array([0.3, 0.3]), 0.5)
+                                    np.array([0.3, 0.3]), 0.5)
     assert seen.tolist() == [8, 8]
     np.testing.assert_allclose(scores, [[1.0, -0.3], [-0.3, 1.0]])
 
 
 def test_frames_that_do_not_see_the_point_do_not_vote():
     c2w = orbit_c2w_gl(8, radius=30.0, height=5.0)
-    labels = masks_of([(POINTS[0], 7)], c2w)
+    labels = masks_of([(POINTS[0], 1)], c2w)
     occluders = no_occluders(8)
     for k in (0, 1, 2):  # a surface 10 cm in front of the point in three frames, whose masks say "none" there
         ((x, y),), z = project_points(POINTS[0][None], c2w[k], INTRINSICS)
         occluders[k][int(y) // 2, int(x) // 2] = z[0] - 10.0
         labels[k][:] = 0
     scores, seen = view_vote_scores(POINTS[:1], c2w, np.tile(INTRINSICS, (8, 1)), labels, occluders, 2,
-                                    [7], np.array([0.3]), 0.5)
+                                    np.array([0.3]), 0.5)
     assert seen.tolist() == [5]
     np.testing.assert_allclose(scores, [[1.0]])
 
@@ -57,19 +57,19 @@ def test_frames_that_do_not_see_the_point_do_not_vote():
 @pytest.mark.parametrize("lam", [0.05, 0.3, 1.0])
 def test_score_is_the_lifting_formula_over_the_views_that_see_the_point(lam):
     c2w = orbit_c2w_gl(8, radius=30.0, height=5.0)
-    labels = masks_of([(POINTS[0], 7)], c2w)
-    for k in range(6):  # 2 of 8 views say target 7
+    labels = masks_of([(POINTS[0], 1)], c2w)
+    for k in range(6):  # 2 of 8 views say the target
         labels[k][:] = 0
     scores, _ = view_vote_scores(POINTS[:1], c2w, np.tile(INTRINSICS, (8, 1)), labels, no_occluders(8), 2,
-                                 [7], np.array([lam]), 0.5)
+                                 np.array([lam]), 0.5)
     np.testing.assert_allclose(scores, [[(1 + lam) * 0.25 - lam]], rtol=1e-6)
 
 
 def test_a_point_outside_every_frame_has_no_views():
     c2w = orbit_c2w_gl(4, radius=30.0, height=5.0)
-    labels = masks_of([(POINTS[0], 7)], c2w)
+    labels = masks_of([(POINTS[0], 1)], c2w)
     behind_all = np.array([[0.0, 0.0, 500.0]])  # far above: outside every frame
     scores, seen = view_vote_scores(behind_all, c2w, np.tile(INTRINSICS, (4, 1)), labels, no_occluders(4), 2,
-                                    [7], np.array([0.3]), 0.5)
+                                    np.array([0.3]), 0.5)
     assert seen.tolist() == [0]
     np.testing.assert_allclose(scores, [[-0.3]])

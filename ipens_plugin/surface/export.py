@@ -211,10 +211,9 @@ def point_scores(
     if view_masks is None:
         return grid_scores
     per_cm, _ = units_per_cm(views.frames.units)
-    lambdas = np.asarray(view_masks.lambdas, np.float32)[None]
-    voted, seen = view_vote_scores(points, views.frames.c2w, views.frames.intrinsics, view_masks.frame_labels,
-                                   surface.occluder_z_depth, surface.stride, grid.target_ids, lambdas[0],
-                                   VISIBLE_WITHIN_CM * per_cm)
+    lambdas = np.asarray(view_masks.lambdas, np.float32)
+    voted, seen = view_vote_scores(points, views.frames.c2w, views.frames.intrinsics, view_masks.frame_channels,
+                                   surface.occluder_z_depth, surface.stride, lambdas, VISIBLE_WITHIN_CM * per_cm)
     reachable = grid_scores > -lambdas + GRID_FLOOR_MARGIN
     scores = np.where(reachable, voted, -lambdas)
     return np.where(seen[:, None] > 0, scores, grid_scores)

@@ -34,8 +34,9 @@ VISIBLE_WITHIN_CM = 0.5
 class ViewMasks:
     """The 2D masks the grid was lifted from, for labelling exported points by the views that see them."""
 
-    frame_labels: Dict[int, np.ndarray]
-    """Dataset frame index -> [H, W] label image of target ids (0 none); frames without one give no information."""
+    frame_channels: Dict[int, np.ndarray]
+    """Dataset frame index -> [H, W] channel map (1..N: the grid's targets in order, 0 none; `datamanager.channel_map`);
+    frames without one give no information."""
     lambdas: np.ndarray
     """[N] lambda of each of the grid's targets, in the grid's order (`LiftingConfig.lambdas`)."""
 
@@ -44,30 +45,26 @@ def view_vote_scores(
     points: np.ndarray,
     c2w: np.ndarray,
     intrinsics: np.ndarray,
-    frame_labels: Dict[int, np.ndarray],
+    frame_channels: Dict[int, np.ndarray],
     occluder_z_depth: Sequence[np.ndarray],
     stride: int,
-    target_ids: Sequence[int],
     lambdas: np.ndarray,
     visible_within: float,
 ) -> Tuple[np.ndarray, np.ndarray]:
     """([P, N] score of each target at each point from the masks of the frames that see it, [P] how many see it).
 
     points: [P, 3] dataset frame. c2w [F, 4, 4] and intrinsics [F, 4] of every dataset frame;
-    frame_labels: frame index -> [H, W] label image of target ids (0 none; frames without one give
-    no information); occluder_z_depth: per frame, [H / stride, W / stride] rendered z-depth where
+    frame_channels: frame index -> [H, W] channel map (1..N, 0 none; frames without one give no
+    information); occluder_z_depth: per frame, [H / stride, W / stride] rendered z-depth where
     opaque, inf elsewhere (`FrameSurface.occluder_z_depth`); lambdas [N] per target; visible_within
     in dataset units. Points no frame sees get -lambda_i for every target.
     """
-    n_targets = len(target_ids)
-    largest = max([int(labels.max()) for labels in frame_labels.values()] + [max(target_ids, default=0)])
-    channel_of_id = np.full(largest + 1, -1, np.int64)
-    channel_of_id[np.asarray(target_ids, np.int64)] = np.arange(n_targets)
+    n_targets = len(lambdas)
     votes = np.zeros((len(points), n_targets), np.float32)
     seen = np.zeros(len(points), np.float32)
-    for frame_index, labels in frame_labels.items():
+    for frame_index, channels in frame_channels.items():
         pixels, z = project_points(points, c2w[frame_index], intrinsics[frame_index])
-        height, width = labels.shape
+        height, width = channels.shape
         with np.errstate(invalid="ignore"):
             x, y = np.floor(pixels[:, 0]), np.floor(pixels[:, 1])
             in_frame = (z > 0) & (x >= 0) & (y >= 0) & (x < width) & (y < height)
@@ -77,9 +74,9 @@ def view_vote_scores(
         in_front = occluder[np.minimum(y // stride, occluder.shape[0] - 1), np.minimum(x // stride, occluder.shape[1] - 1)]
         visible = in_frame & (z <= in_front + visible_within)
         seen += visible
-        channel = channel_of_id[labels[y, x]]
-        hit = visible & (channel >= 0)
-        np.add.at(votes, (np.nonzero(hit)[0], channel[hit]), 1.0)
+        channel = channels[y, x].astype(np.int64)
+        hit = visible & (channel > 0)
+        np.add.at(votes, (np.nonzero(hit)[0], channel[hit] - 1), 1.0)
     fraction = votes / np.maximum(seen, 1.0)[:, None]
     lambdas = np.asarray(lambdas, np.float32)[None]
     return (1 + lambdas) * fraction - lambdas, seen
