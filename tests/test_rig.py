@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -33,7 +34,7 @@ from ipens_plugin.rig.geometry import (
     w2c_cv_to_c2w_gl,
 )
 from ipens_plugin.rig.marker import detect_markers, marker_scale
-from ipens_plugin.rig.realsense import write_recording
+from ipens_plugin.rig.realsense import open_bag, pair_by_timestamp, write_recording
 from ipens_plugin.rig.sfm import orbit_pairs
 from ipens_plugin.rig.sources import RawFrame
 from ipens_plugin.synth.boxscene import BoxScene, orbit_c2w_gl, render
@@ -254,6 +255,37 @@ def test_process_recording_takes_scale_from_depth(box_orbit, tmp_path: Path):
     assert np.median(cmp.translation_error) < 0.02
     assert cmp.scale == pytest.approx(1.0, abs=0.02)
     np.testing.assert_allclose(data.c2w[:, :3, 3], poses[:, :3, 3], atol=0.02 * RADIUS)
+
+
+def test_a_slow_reader_gets_every_frame_of_a_recording(tmp_path: Path):
+    """Playback waits for whoever reads it: a reader that spends 50 ms on each frame still gets all 24,
+    in order, with its depth (librealsense's syncer dropped everything past 16 framesets behind)."""
+    n, w, h = 24, 64, 48
+    frames = [np.full((h, w, 3), 10 * k, np.uint8) for k in range(n)]
+    depths_m = [np.full((h, w), 0.25 + 0.01 * k, np.float32) for k in range(n)]
+    rec = tmp_path / "slow.db3"
+    write_recording(rec, frames, depths_m, 50.0, 50.0, w / 2, h / 2, fps=30)
+    source = open_bag(rec)
+    early = source.frames()
+    assert [int(next(early).bgr[0, 0, 0]) for _ in range(3)] == [0, 10, 20]
+    early.close()  # stopping part way must not hang the playback's callbacks
+    got = []
+    for frame in source.frames():
+        time.sleep(0.05)
+        got.append(frame)
+    assert [int(f.bgr[h // 2, w // 2, 0]) for f in got] == [10 * k for k in range(n)]
+    np.testing.assert_allclose([f.depth_m[h // 2, w // 2] for f in got], [0.25 + 0.01 * k for k in range(n)], atol=1e-3)
+    np.testing.assert_allclose([f.time_s for f in got], np.arange(n) / 30.0, atol=1e-6)
+
+
+def test_pairing_by_timestamp_leaves_a_colour_frame_without_its_lost_depth_frame():
+    """Colour every 33 ms, the depth frame of the third one lost: that one goes alone, the others keep theirs."""
+    read = [(True, 0.0, "c0"), (False, 1.0, "d0"), (True, 33.0, "c1"), (False, 34.0, "d1"), (True, 66.0, "c2"),
+            (True, 100.0, "c3"), (False, 99.0, "d3"), (False, 133.0, "d4"), (True, 134.0, "c4"), (True, 166.0, "c5")]
+    pairs = list(pair_by_timestamp(read, tolerance_ms=16.0, give_up_after_ms=100.0, has_depth=True))
+    assert pairs == [("c0", "d0"), ("c1", "d1"), ("c2", None), ("c3", "d3"), ("c4", "d4"), ("c5", None)]
+    colour_only = [(True, 33.0 * k, f"c{k}") for k in range(3)]
+    assert list(pair_by_timestamp(colour_only, 16.0, 100.0, has_depth=False)) == [("c0", None), ("c1", None), ("c2", None)]
 
 
 def test_marker_scale_from_true_poses(box_orbit):

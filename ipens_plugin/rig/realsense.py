@@ -6,9 +6,13 @@ still plays back the older ROS1 `.bag` files. Both are "bags" here.
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
+from collections import deque
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Iterable, Iterator, Optional, Sequence, TypeVar
 
 import numpy as np
 
@@ -85,34 +89,34 @@ def open_bag(path: Path) -> CaptureSource:
     """A RealSense recording as a CaptureSource: colour frames (BGR), depth aligned to colour in metres, intrinsics.
 
     The file is opened as a playback device with real-time playback off *before* its sensors
-    start, so playback waits for us and no frame is dropped (a pipeline starts in real time and
-    loses the first frames). Colour and depth are paired by librealsense's syncer; a colour
+    start (a pipeline starts in real time and loses the first frames). With real time off the
+    file reader waits for each sensor callback to return, so our callback's blocking put into a
+    small queue holds playback back to the pace of whoever reads the frames: nothing is dropped
+    however slow the consumer. (librealsense's syncer is not used: its output queue drops the
+    oldest framesets once the consumer falls 16 behind.) Colour and depth are paired by
+    timestamp (`pair_by_timestamp`) and aligned to colour by librealsense's `align`; a colour
     frame without a partner simply has no depth.
     """
     rs = _rs()
     info = _probe_bag(rs, path)
 
     def frames() -> Iterator[RawFrame]:
-        playback, sensors, sync = _start_playback(rs, path)
         align = rs.align(rs.stream.color) if info["has_depth"] else None
+        period_ms = 1000.0 / info["fps"]
         t0, k, last_ts = None, 0, None
-        try:
-            while True:
-                stopped = playback.current_status() == rs.playback_status.stopped
-                ok, frameset = sync.try_wait_for_frames(200 if stopped else 5000)
-                if not ok:
-                    break
-                colour = frameset.get_color_frame()
-                if not colour:
-                    continue
+        with _played_frames(rs, path) as stream:
+            pairs = pair_by_timestamp(
+                stream, tolerance_ms=0.5 * period_ms, give_up_after_ms=3 * period_ms, has_depth=info["has_depth"]
+            )
+            for colour, depth in pairs:
                 ts = colour.get_timestamp() / 1000.0
                 if last_ts is not None and ts <= last_ts:
                     continue  # a repeated frame
                 last_ts = ts
                 t0 = ts if t0 is None else t0
                 depth_m = None
-                if align is not None and frameset.get_depth_frame():
-                    aligned = align.process(frameset)
+                if align is not None and depth is not None:
+                    aligned = align.process(_frameset(rs, colour, depth))
                     dframe = aligned.get_depth_frame()
                     if dframe:
                         depth_m = np.asanyarray(dframe.get_data()).astype(np.float32) * info["depth_scale"]
@@ -120,10 +124,6 @@ def open_bag(path: Path) -> CaptureSource:
                 bgr = _to_bgr(np.asanyarray(colour.get_data()), info["colour_format"])
                 yield RawFrame(index=k, time_s=ts - t0, bgr=bgr, depth_m=depth_m)
                 k += 1
-        finally:
-            for sensor in sensors:
-                sensor.stop()
-                sensor.close()
 
     return CaptureSource(
         kind="bag",
@@ -136,6 +136,101 @@ def open_bag(path: Path) -> CaptureSource:
     )
 
 
+T = TypeVar("T")
+
+
+def pair_by_timestamp(
+    frames: Iterable[tuple[bool, float, T]],
+    tolerance_ms: float,
+    give_up_after_ms: float,
+    has_depth: bool,
+) -> Iterator[tuple[T, Optional[T]]]:
+    """(is_colour, timestamp_ms, frame) in reading order -> (colour, depth or None), in colour order.
+
+    A colour frame takes the depth frame within `tolerance_ms` of it; it goes without one once a
+    frame more than `give_up_after_ms` newer has been read (the file is read in time order, so a
+    partner cannot come later), or at the end. Older unpaired depth frames are dropped.
+    """
+    colours: deque = deque()
+    depths: deque = deque()
+    newest_ms = -np.inf
+
+    def ready(final: bool) -> Iterator[tuple[T, Optional[T]]]:
+        while colours:
+            colour_ms, colour = colours[0]
+            while depths and depths[0][0] < colour_ms - tolerance_ms:
+                depths.popleft()
+            if depths and depths[0][0] <= colour_ms + tolerance_ms:
+                colours.popleft()
+                yield colour, depths.popleft()[1]
+            elif not has_depth or final or depths or newest_ms > colour_ms + give_up_after_ms:
+                colours.popleft()
+                yield colour, None
+            else:
+                return
+
+    for is_colour, stamp_ms, frame in frames:
+        newest_ms = max(newest_ms, stamp_ms)
+        (colours if is_colour else depths).append((stamp_ms, frame))
+        yield from ready(final=False)
+    yield from ready(final=True)
+
+
+@contextmanager
+def _played_frames(rs, path: Path) -> Iterator[Iterator[tuple[bool, float, object]]]:
+    """The recording's colour and depth frames as (is_colour, timestamp_ms, frame), played as fast as they are read."""
+    device = _load(rs, path)
+    playback = device.as_playback()
+    playback.set_real_time(False)
+    handed: queue.Queue = queue.Queue(maxsize=4)
+    closing = threading.Event()
+
+    def on_frame(frame) -> None:
+        frame.keep()
+        item = (frame.get_profile().stream_type() == rs.stream.color, frame.get_timestamp(), frame)
+        while not closing.is_set():
+            try:
+                handed.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def read() -> Iterator[tuple[bool, float, object]]:
+        idle_s = 0.0
+        while idle_s < 5.0:
+            try:
+                yield handed.get(timeout=0.2)
+                idle_s = 0.0
+            except queue.Empty:
+                if playback.current_status() == rs.playback_status.stopped and handed.empty():
+                    return
+                idle_s += 0.2
+
+    sensors = []
+    for sensor in device.query_sensors():
+        profiles = _wanted_profiles(rs, sensor)
+        if profiles:
+            sensor.open(profiles)
+            sensor.start(on_frame)
+            sensors.append(sensor)
+    try:
+        yield read()
+    finally:
+        closing.set()
+        for sensor in sensors:
+            sensor.stop()
+            sensor.close()
+
+
+def _frameset(rs, colour, depth):
+    """One librealsense frameset of a colour and a depth frame, which is what `align` takes."""
+    block = rs.processing_block(lambda _, source: source.frame_ready(source.allocate_composite_frame([colour, depth])))
+    out = rs.frame_queue(1, True)
+    block.start(out)
+    block.invoke(colour)
+    return out.wait_for_frame().as_frameset()
+
+
 def _load(rs, path: Path):
     try:
         return rs.context().load_device(str(path))
@@ -145,21 +240,6 @@ def _load(rs, path: Path):
 
 def _wanted_profiles(rs, sensor) -> list:
     return [p for p in sensor.get_stream_profiles() if p.stream_type() in (rs.stream.color, rs.stream.depth)]
-
-
-def _start_playback(rs, path: Path):
-    device = _load(rs, path)
-    playback = device.as_playback()
-    playback.set_real_time(False)
-    sync = rs.syncer(16)
-    sensors = []
-    for sensor in device.query_sensors():
-        profiles = _wanted_profiles(rs, sensor)
-        if profiles:
-            sensor.open(profiles)
-            sensor.start(sync)
-            sensors.append(sensor)
-    return playback, sensors, sync
 
 
 def _probe_bag(rs, path: Path) -> dict:
