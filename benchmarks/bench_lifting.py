@@ -19,7 +19,7 @@ Targets (issues 4 and 21):
   of 1 target; lifting <= 2x one no-grad render pass over the same rays.
 
     .venv/bin/python benchmarks/bench_lifting.py [--steps 3000] [--scenes rice wheat rice-high]
-        [--skip-weightfree | --only-weightfree] [--skip-timing] [--refine-min-gain 0.3]
+        [--skip-weightfree | --only-weightfree] [--skip-timing] [--refine-min-gain 0.3] [--compare-every-ray]
 """
 
 from __future__ import annotations
@@ -151,7 +151,8 @@ def print_timings(pipeline: IPENSPipeline, everything: PromptSet) -> None:
 
 
 def run_scene(
-    name: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool, refine_min_gain: float
+    name: str, steps: int, skip_weightfree: bool, skip_timing: bool, only_weightfree: bool, refine_min_gain: float,
+    compare_every_ray: bool,
 ) -> None:
     scene_args = dict(SCENES[name])
     species = scene_args.pop("species")
@@ -163,14 +164,15 @@ def run_scene(
         prompts_path = data / "all-instances-prompts.json"
         save_prompts(prompts_path, everything)
         pipeline, _ = trained_pipeline(species, steps=steps, masks_prompts=prompts_path, **scene_args)
-        run_ground_truth_masks(pipeline, data, everything, skip_timing, refine_min_gain)
+        run_ground_truth_masks(pipeline, data, everything, skip_timing, refine_min_gain, compare_every_ray)
     if not skip_weightfree:
         pipeline, _ = trained_pipeline(species, steps=steps, **scene_args)
         run_weightfree(pipeline, data, species, {"width": scene_args["width"], "height": scene_args["height"]})
 
 
 def run_ground_truth_masks(
-    pipeline: IPENSPipeline, data: Path, everything: PromptSet, skip_timing: bool, refine_min_gain: float = 0.0
+    pipeline: IPENSPipeline, data: Path, everything: PromptSet, skip_timing: bool, refine_min_gain: float = 0.0,
+    compare_every_ray: bool = False,
 ) -> None:
     """The masks segmenter fed ground-truth masks of every instance (`everything`, the prompts the field was
     trained with, as `ns-train --pipeline.segmenter masks` trains), then (unless skipped) the speed figures."""
@@ -184,9 +186,25 @@ def run_ground_truth_masks(
     if refine_min_gain:
         print_scores(f"masks segmenter fed ground-truth masks, export with --refine-min-gain {refine_min_gain:g}",
                      scores_3d(pipeline, data, DepthRefinement.in_cm(per_cm=1.0, min_gain=refine_min_gain)), goals)
-
+    if compare_every_ray:
+        print_every_ray_comparison(pipeline, data, everything, goals)
     if not skip_timing:
         print_timings(pipeline, everything)
+
+
+def print_every_ray_comparison(pipeline: IPENSPipeline, data: Path, everything: PromptSet, goals: Dict[str, float]) -> None:
+    """Lifting time with the far rays subsampled (the default) and with every ray rendered, then the export
+    without refinement from the every-ray grid, beside the subsampled grid's row above (same field, same masks)."""
+    lifting = pipeline.config.lifting
+    stride = lifting.far_ray_stride
+    subsampled = timed_lift(pipeline, everything, "linear")
+    lifting.far_ray_stride = 1
+    every = timed_lift(pipeline, everything, "linear")
+    print(f"  lifting {len(everything.targets)} targets: far rays 1 in {stride}x{stride} {subsampled:.1f} s, "
+          f"every ray {every:.1f} s -> {every / subsampled:.2f}x")
+    print_scores("as the first row, lifted from every ray (--pipeline.lifting.far-ray-stride 1)",
+                 scores_3d(pipeline, data, refinement=None), goals)
+    lifting.far_ray_stride = stride
 
 
 def run_weightfree(pipeline: IPENSPipeline, data: Path, species: str, size: Dict[str, int]) -> None:
@@ -216,9 +234,12 @@ def main() -> None:
     parser.add_argument("--skip-timing", action="store_true", help="accuracy only (the timings do not depend on it)")
     parser.add_argument("--refine-min-gain", type=float, default=0.0,
                         help="also score the ground-truth-mask export refined with this min_gain (0: no extra row)")
+    parser.add_argument("--compare-every-ray", action="store_true",
+                        help="also lift from every ray (no far-ray subsampling): both lifting times, and its export")
     args = parser.parse_args()
     for name in args.scenes:
-        run_scene(name, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree, args.refine_min_gain)
+        run_scene(name, args.steps, args.skip_weightfree, args.skip_timing, args.only_weightfree, args.refine_min_gain,
+                  args.compare_every_ray)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from ipens_plugin.geometry.boxes import box_holding_targets
 from ipens_plugin.geometry.frames import dataset_to_training_points
 from ipens_plugin.legacy_config import upgrade_pipeline_state
 from ipens_plugin.lifting.lift import LiftingConfig, RayChunk, VoteAccumulator, lift_sgd
+from ipens_plugin.lifting.ray_selection import lifting_ray_weights
 from ipens_plugin.model import IPENSModelConfig
 from ipens_plugin.segmenters.base import FrameLabels, Segmenter
 from ipens_plugin.segmenters.choose import SegmenterName, check_segmenter_inputs, make_segmenter, segmenter_class
@@ -272,22 +273,26 @@ class IPENSPipeline(VanillaPipeline):
         return torch.from_numpy(grown).float().to(self.device), [len(points) for points in surfaces]
 
     def ray_chunks(self, aabb: torch.Tensor, progress: Optional[ProgressFn] = None):
-        """RayChunks of every training image's rays through the grid's box `aabb`: the field's samples and
-        weights with each ray's 2D label (rays that miss the box cannot vote)."""
+        """RayChunks of the training images' rays through the grid's box `aabb`: the field's samples and
+        weights (times the ray's vote weight, lifting/ray_selection.py) with each ray's 2D label (rays that
+        miss the box cannot vote)."""
         cameras = self.datamanager.train_dataset.cameras.to(self.device)
         chunk = self.config.lifting.chunk_rays
         n_images = len(cameras)
         self.model.eval()
+        lifting = self.config.lifting
         for image_index in tqdm(range(n_images), desc="lifting: votes of every image's rays"):
-            labels = self.datamanager.camera_labels(image_index).reshape(-1).long()
+            labels = self.datamanager.camera_labels(image_index).long()
             if (labels < 0).all():
                 continue
+            vote_weight = lifting_ray_weights(labels, image_index, lifting.near_target_px, lifting.far_ray_stride)
+            vote_weight, labels = vote_weight.reshape(-1), labels.reshape(-1)
             bundle = cameras.generate_rays(camera_indices=image_index, keep_shape=False)
-            through = torch.nonzero(rays_through_box(bundle.origins, bundle.directions, aabb))[:, 0]
+            through = torch.nonzero(rays_through_box(bundle.origins, bundle.directions, aabb) & (vote_weight > 0))[:, 0]
             for start in range(0, len(through), chunk):
                 rays = through[start : start + chunk]
                 positions, weights = self.model.sample_weights(bundle[rays])
-                yield RayChunk(positions=positions, weights=weights, labels=labels[rays])
+                yield RayChunk(positions=positions, weights=weights * vote_weight[rays, None], labels=labels[rays])
             if progress:
                 progress("lifting", (image_index + 1) / n_images)
 

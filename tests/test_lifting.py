@@ -1,6 +1,7 @@
 """Mask grid lookups and both liftings on a small analytic scene (no radiance field needed)."""
 
 import numpy as np
+import pytest
 import torch
 
 from ipens_plugin.lifting.lift import (
@@ -12,6 +13,7 @@ from ipens_plugin.lifting.lift import (
     render_masks,
 )
 from ipens_plugin.lifting.grid import MaskGrid, query_grid, trilinear_corners
+from ipens_plugin.lifting.ray_selection import lifting_ray_weights
 from ipens_plugin.pipeline import rays_through_box
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -34,39 +36,43 @@ def test_points_outside_the_box_have_no_weight():
     assert torch.all(weights == 0)
 
 
+BOXES = [(np.array([-0.6, -0.2, -0.2]), np.array([-0.1, 0.3, 0.3])), (np.array([0.1, -0.3, -0.3]), np.array([0.5, 0.1, 0.1]))]
+"""Targets 1 and 2 of the analytic scene; rays that miss both end on a floor (label 0)."""
+
+
+def _rays_to_boxes(origin: np.ndarray, directions: np.ndarray, t: np.ndarray, floor_z: float = -np.inf) -> RayChunk:
+    """Rays from `origin` along unit `directions` [R, 3], sampled at `t`: all weight on the first box hit, or
+    on the plane z = `floor_z` (label 0), or on the last sample."""
+    positions = origin + directions[:, None, :] * t[None, :, None]
+    n_rays = len(directions)
+    labels = np.zeros(n_rays, dtype=np.int64)
+    weights = np.zeros((n_rays, len(t)))
+    below = positions[..., 2] <= floor_z
+    hit_t = np.where(below.any(axis=1), t[below.argmax(axis=1)], np.inf)
+    for k, (lo, hi) in enumerate(BOXES, start=1):
+        inside = ((positions >= lo) & (positions <= hi)).all(axis=-1)
+        first = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+        closer = (first >= 0) & (t[first] < hit_t)
+        hit_t[closer] = t[first[closer]]
+        labels[closer] = k
+    floor = np.where(~np.isfinite(hit_t))[0]
+    hit_t[floor] = t[-1]
+    idx = np.abs(t[None, :] - hit_t[:, None]).argmin(axis=1)
+    weights[np.arange(n_rays), idx] = 1.0
+    return RayChunk(positions=torch.from_numpy(positions).float(), weights=torch.from_numpy(weights).float(),
+                    labels=torch.from_numpy(labels))
+
+
 def _scene_chunks(n_views: int = 12, rays_per_view: int = 600, seed: int = 0):
-    """Rays from cameras on a circle hitting the first of two boxes (targets 1 and 2) or a floor (label 0)."""
+    """Rays from cameras on a circle to random points, hitting the first of the two boxes or the floor."""
     rng = np.random.default_rng(seed)
-    boxes = [(np.array([-0.6, -0.2, -0.2]), np.array([-0.1, 0.3, 0.3])), (np.array([0.1, -0.3, -0.3]), np.array([0.5, 0.1, 0.1]))]
     chunks = []
     t = np.linspace(0.05, 4.0, 96)
     for view in range(n_views):
         angle = 2 * np.pi * view / n_views
         origin = np.array([2.5 * np.cos(angle), 2.5 * np.sin(angle), 0.4])
-        targets = rng.uniform(-0.7, 0.7, size=(rays_per_view, 3))
-        directions = targets - origin
-        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        positions = origin + directions[:, None, :] * t[None, :, None]
-        labels = np.zeros(rays_per_view, dtype=np.int64)
-        weights = np.zeros((rays_per_view, len(t)))
-        hit_t = np.full(rays_per_view, np.inf)
-        for k, (lo, hi) in enumerate(boxes, start=1):
-            inside = ((positions >= lo) & (positions <= hi)).all(axis=-1)
-            first = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
-            closer = (first >= 0) & (t[first] < hit_t)
-            hit_t[closer] = t[first[closer]]
-            labels[closer] = k
-        floor = np.where(~np.isfinite(hit_t))[0]
-        hit_t[floor] = t[-1]
-        idx = np.abs(t[None, :] - hit_t[:, None]).argmin(axis=1)
-        weights[np.arange(rays_per_view), idx] = 1.0
-        chunks.append(
-            RayChunk(
-                positions=torch.from_numpy(positions).float(),
-                weights=torch.from_numpy(weights).float(),
-                labels=torch.from_numpy(labels),
-            )
-        )
+        directions = rng.uniform(-0.7, 0.7, size=(rays_per_view, 3)) - origin
+        chunks.append(_rays_to_boxes(origin, directions / np.linalg.norm(directions, axis=1, keepdims=True), t))
     return chunks
 
 
@@ -187,3 +193,67 @@ def test_claimable_covers_every_point_a_move_within_reach_could_assign():
         best = grid.query(moved).float().amax(dim=-1)
         assert not bool(((best > 0) & ~claimable).any())
     assert bool(claimable[grid.query(points).float().amax(dim=-1) > 0].all())
+
+
+def test_far_rays_are_subsampled_without_bias():
+    """Target pixels and their 2-px ring weigh 1, one far pixel in 2x2 weighs 4, no-information pixels 0; over
+    four consecutive frames every informative pixel weighs 1 on average, so the support B is unbiased."""
+    labels = torch.zeros(30, 40, dtype=torch.long)
+    labels[10:13, 20:22] = 3
+    labels[:, 35:] = -1
+    frames = [lifting_ray_weights(labels, k, near_px=2, stride=2) for k in range(4)]
+    near = torch.zeros(30, 40, dtype=torch.bool)
+    near[8:15, 18:24] = True
+    for weight in frames:
+        assert torch.all(weight[near] == 1) and torch.all(weight[:, 35:] == 0)
+        far = weight[~near & (labels >= 0)]
+        assert set(far.unique().tolist()) == {0.0, 4.0}
+        assert (far == 4).float().mean() == pytest.approx(0.25, abs=0.02)
+    assert torch.equal(torch.stack(frames).mean(dim=0), (labels >= 0).float())
+    assert torch.equal(lifting_ray_weights(labels, 5, near_px=2, stride=1), (labels >= 0).float())
+
+
+def _image_chunks(n_views: int, size: int = 64):
+    """Every pixel's ray of `size` x `size` pinhole views on a circle, looking down at the two boxes on a floor;
+    every third view's mask misses target 2 (its pixels say 0), which only the lambda penalty answers."""
+    t = np.linspace(0.05, 4.0, 96)
+    chunks = []
+    for view in range(n_views):
+        angle = 2 * np.pi * view / n_views
+        origin = np.array([2.5 * np.cos(angle), 2.5 * np.sin(angle), 1.2])
+        forward = -origin / np.linalg.norm(origin)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, forward)
+        v, u = np.meshgrid(np.linspace(-0.45, 0.45, size), np.linspace(-0.45, 0.45, size), indexing="ij")
+        directions = forward + u.reshape(-1, 1) * right - v.reshape(-1, 1) * up
+        chunk = _rays_to_boxes(origin, directions / np.linalg.norm(directions, axis=1, keepdims=True), t, floor_z=-0.3)
+        if view % 3 == 0:
+            chunk.labels[chunk.labels == 2] = 0
+        chunks.append(chunk)
+    return chunks
+
+
+def test_subsampled_far_rays_lift_what_every_ray_lifts():
+    """Rendering every ray near the targets' masks and one in four of the rest, from about a third of the rays:
+    the targets' votes are the same, the support B of the seen voxels stays unbiased (weighing the far rays 1
+    instead of 4 would read it 47 % low) and within 10 % voxel by voxel, and the voxels get the same labels."""
+    size, resolution, lam = 64, 24, 0.3
+    full, sparse = VoteAccumulator(2, resolution, AABB), VoteAccumulator(2, resolution, AABB)
+    rendered = total = 0
+    for view, chunk in enumerate(_image_chunks(24, size)):
+        full.add(chunk)
+        weight = lifting_ray_weights(chunk.labels.view(size, size), view, near_px=2, stride=2).reshape(-1)
+        keep = weight > 0
+        sparse.add(RayChunk(chunk.positions[keep], chunk.weights[keep] * weight[keep, None], chunk.labels[keep]))
+        rendered, total = rendered + int(keep.sum()), total + len(keep)
+    assert rendered < 0.4 * total
+    assert torch.equal(sparse.votes, full.votes)
+    seen = full.support > 1.0
+    assert sparse.support[seen].sum() / full.support[seen].sum() == pytest.approx(1.0, abs=0.02)
+    assert (sparse.support[seen] - full.support[seen]).abs().sum() / full.support[seen].sum() < 0.1
+    seen = seen.view(resolution, resolution, resolution)
+    by_full, _ = assign_instances(full.scores(lam).permute(1, 2, 3, 0)[seen])
+    by_sparse, _ = assign_instances(sparse.scores(lam).permute(1, 2, 3, 0)[seen])
+    assert (by_full > 0).sum() > 300
+    assert (by_full == by_sparse).float().mean() > 0.99

@@ -49,6 +49,11 @@ class LiftingConfig:
     """SGD learning rate (only for `--pipeline.lifting.method sgd`)."""
     chunk_rays: int = 1 << 14
     """Rays rendered at once while lifting (the paper's 2^14)."""
+    near_target_px: int = 3
+    """Rays within this many pixels of a target's mask are all rendered (lifting/ray_selection.py)."""
+    far_ray_stride: int = 2
+    """Of the rays farther from every target, one in stride x stride is rendered, its vote weighed stride^2;
+    1 renders every ray (the paper's lifting)."""
     grid_bounds: Optional[Tuple[float, float, float, float, float, float]] = None
     """Crop of the mask grid: x0 y0 z0 x1 y1 z1 in the dataset frame and units; default the plant's box
     (the volume nearly every camera sees, geometry/boxes.py)."""
