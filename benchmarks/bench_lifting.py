@@ -114,7 +114,8 @@ def timed_lift(pipeline: IPENSPipeline, prompts: PromptSet, method: str) -> floa
 
 
 def render_pass_seconds(pipeline: IPENSPipeline) -> float:
-    """One no-grad render pass (rgb, depth, ...) over exactly the rays lifting visits (those through the grid)."""
+    """One no-grad render pass (rgb, depth, ...) over every ray through the grid's box: the rays lifting would
+    visit with `--pipeline.lifting.far-ray-stride 1` (by default it renders only a subset of them)."""
     cameras = pipeline.datamanager.train_dataset.cameras.to(pipeline.device)
     chunk = pipeline.config.lifting.chunk_rays
     aabb = pipeline.grid_aabb().to(pipeline.device)

@@ -277,10 +277,10 @@ class IPENSPipeline(VanillaPipeline):
         weights (times the ray's vote weight, lifting/ray_selection.py) with each ray's 2D label (rays that
         miss the box cannot vote)."""
         cameras = self.datamanager.train_dataset.cameras.to(self.device)
-        chunk = self.config.lifting.chunk_rays
+        lifting = self.config.lifting
+        chunk = lifting.chunk_rays
         n_images = len(cameras)
         self.model.eval()
-        lifting = self.config.lifting
         for image_index in tqdm(range(n_images), desc="lifting: votes of every image's rays"):
             labels = self.datamanager.camera_labels(image_index).long()
             if (labels < 0).all():

@@ -55,8 +55,7 @@ def _rays_to_boxes(origin: np.ndarray, directions: np.ndarray, t: np.ndarray, fl
         closer = (first >= 0) & (t[first] < hit_t)
         hit_t[closer] = t[first[closer]]
         labels[closer] = k
-    floor = np.where(~np.isfinite(hit_t))[0]
-    hit_t[floor] = t[-1]
+    hit_t[~np.isfinite(hit_t)] = t[-1]
     idx = np.abs(t[None, :] - hit_t[:, None]).argmin(axis=1)
     weights[np.arange(n_rays), idx] = 1.0
     return RayChunk(positions=torch.from_numpy(positions).float(), weights=torch.from_numpy(weights).float(),
