@@ -282,10 +282,32 @@ def test_pairing_by_timestamp_leaves_a_colour_frame_without_its_lost_depth_frame
     """Colour every 33 ms, the depth frame of the third one lost: that one goes alone, the others keep theirs."""
     read = [(True, 0.0, "c0"), (False, 1.0, "d0"), (True, 33.0, "c1"), (False, 34.0, "d1"), (True, 66.0, "c2"),
             (True, 100.0, "c3"), (False, 99.0, "d3"), (False, 133.0, "d4"), (True, 134.0, "c4"), (True, 166.0, "c5")]
-    pairs = list(pair_by_timestamp(read, tolerance_ms=16.0, give_up_after_ms=100.0, has_depth=True))
+    pairs = list(pair_by_timestamp(read, tolerance_ms=16.0, max_waiting=64, has_depth=True))
     assert pairs == [("c0", "d0"), ("c1", "d1"), ("c2", None), ("c3", "d3"), ("c4", "d4"), ("c5", None)]
     colour_only = [(True, 33.0 * k, f"c{k}") for k in range(3)]
-    assert list(pair_by_timestamp(colour_only, 16.0, 100.0, has_depth=False)) == [("c0", None), ("c1", None), ("c2", None)]
+    assert list(pair_by_timestamp(colour_only, 16.0, 64, has_depth=False)) == [("c0", None), ("c1", None), ("c2", None)]
+
+
+def test_pairing_by_timestamp_waits_for_a_stream_that_runs_behind():
+    """Playback feeds each stream from its own thread, so colour can arrive a dozen frames before
+    the depth of the same instant (how CI lost a depth frame): every colour frame still gets its
+    depth, whichever stream is ahead; a stream that stops only holds `max_waiting` frames."""
+    n, lag = 30, 12
+    colour = [(True, 33.0 * k, f"c{k}") for k in range(n)]
+    depth = [(False, 33.0 * k + 1.0, f"d{k}") for k in range(n)]
+    for ahead, behind in ((colour, depth), (depth, colour)):
+        read = ahead[:lag] + [f for pair in zip(behind, ahead[lag:]) for f in pair] + behind[n - lag:]
+        pairs = list(pair_by_timestamp(read, tolerance_ms=16.0, max_waiting=64, has_depth=True))
+        assert pairs == [(f"c{k}", f"d{k}") for k in range(n)]
+    read_so_far = []
+
+    def depth_stalled():
+        for f in colour:
+            read_so_far.append(f)
+            yield f
+
+    first = next(pair_by_timestamp(depth_stalled(), tolerance_ms=16.0, max_waiting=8, has_depth=True))
+    assert first == ("c0", None) and len(read_so_far) == 9
 
 
 def test_marker_scale_from_true_poses(box_orbit):

@@ -106,7 +106,7 @@ def open_bag(path: Path) -> CaptureSource:
         t0, k, last_ts = None, 0, None
         with _played_frames(rs, path) as stream:
             pairs = pair_by_timestamp(
-                stream, tolerance_ms=0.5 * period_ms, give_up_after_ms=3 * period_ms, has_depth=info["has_depth"]
+                stream, tolerance_ms=0.5 * period_ms, max_waiting=MAX_WAITING_FRAMES, has_depth=info["has_depth"]
             )
             for colour, depth in pairs:
                 ts = colour.get_timestamp() / 1000.0
@@ -138,22 +138,27 @@ def open_bag(path: Path) -> CaptureSource:
 
 T = TypeVar("T")
 
+MAX_WAITING_FRAMES = 64
+"""How many frames of one stream may wait for a partner. Playback hands each stream to its own
+librealsense dispatcher thread (a 10-frame queue each), so one stream can be read a dozen frames
+ahead of the other; this bound is far above that and only caps memory when a stream stops."""
+
 
 def pair_by_timestamp(
     frames: Iterable[tuple[bool, float, T]],
     tolerance_ms: float,
-    give_up_after_ms: float,
+    max_waiting: int,
     has_depth: bool,
 ) -> Iterator[tuple[T, Optional[T]]]:
-    """(is_colour, timestamp_ms, frame) in reading order -> (colour, depth or None), in colour order.
+    """(is_colour, timestamp_ms, frame) as the streams deliver them -> (colour, depth or None), in colour order.
 
-    A colour frame takes the depth frame within `tolerance_ms` of it; it goes without one once a
-    frame more than `give_up_after_ms` newer has been read (the file is read in time order, so a
-    partner cannot come later), or at the end. Older unpaired depth frames are dropped.
+    Each stream arrives in time order, but the two streams are not in step with each other. A
+    colour frame takes the depth frame within `tolerance_ms` of it; it goes without one once a
+    newer depth frame has arrived (its partner was lost), once more than `max_waiting` frames of
+    either stream wait, or at the end. Depth frames older than every waiting colour frame are dropped.
     """
     colours: deque = deque()
     depths: deque = deque()
-    newest_ms = -np.inf
 
     def ready(final: bool) -> Iterator[tuple[T, Optional[T]]]:
         while colours:
@@ -163,14 +168,15 @@ def pair_by_timestamp(
             if depths and depths[0][0] <= colour_ms + tolerance_ms:
                 colours.popleft()
                 yield colour, depths.popleft()[1]
-            elif not has_depth or final or depths or newest_ms > colour_ms + give_up_after_ms:
+            elif not has_depth or final or depths or len(colours) > max_waiting:
                 colours.popleft()
                 yield colour, None
             else:
                 return
+        while len(depths) > max_waiting:
+            depths.popleft()
 
     for is_colour, stamp_ms, frame in frames:
-        newest_ms = max(newest_ms, stamp_ms)
         (colours if is_colour else depths).append((stamp_ms, frame))
         yield from ready(final=False)
     yield from ready(final=True)
