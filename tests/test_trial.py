@@ -32,7 +32,9 @@ from ipens_plugin.trial.summary import trait_groups, write_summary
 BIN = Path(sys.executable).parent
 pytestmark = pytest.mark.slow
 
-TRAIN_ARGS = "--max-num-iterations 30 --pipeline.model.mask-grid-resolution 16 --pipeline.rear-frame-check False"
+# The trial's bookkeeping is under test, not the field: the shortest training that writes a checkpoint.
+TRAIN_ARGS = ("--max-num-iterations 10 --pipeline.datamanager.train-num-rays-per-batch 512 "
+              "--pipeline.model.mask-grid-resolution 16 --pipeline.rear-frame-check False")
 METADATA = {"a": ("IR64", "1"), "b": ("IR64", "2"), "c": ("Nipponbare", "1"), "bad": ("Nipponbare", "2")}
 
 

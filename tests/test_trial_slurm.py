@@ -113,7 +113,8 @@ def test_a_two_plant_trial_runs_through_slurm(slurm, tmp_path):
     )
     (tmp_path / "trial.toml").write_text(
         'manifest = "plants.csv"\noutput = "OUT"\ngroup_by = "treatment"\n'
-        '[steps]\ntrain_args = "--max-num-iterations 30 --pipeline.model.mask-grid-resolution 16 '
+        '[steps]\ntrain_args = "--max-num-iterations 10 --pipeline.datamanager.train-num-rays-per-batch 512 '
+        '--pipeline.model.mask-grid-resolution 16 '
         '--pipeline.rear-frame-check False"\n'
         '[resources]\ncpus = 1\n'
         '[cluster]\nkind = "slurm"\ncores = 1\nmemory = "1GB"\nwalltime = "00:15:00"\ninterface = "lo"\n'
