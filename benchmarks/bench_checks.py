@@ -2,7 +2,8 @@
 
 Generates a rice scene, breaks one copy per fault and times both commands on it (wall clock,
 the process started fresh each time). Also times the floor no check can go below: starting
-Python and importing nerfstudio's `ns-train`. Prints one row per fault and the machine's load.
+Python and importing nerfstudio's `ns-train`, with this plugin's start-up fix and without it.
+Prints one row per fault and the machine's load.
 
     .venv/bin/python benchmarks/bench_checks.py [--frames 60] [--no-train]
 """
@@ -27,6 +28,7 @@ import numpy as np
 from ipens_plugin.synth import generate_scene
 
 BIN = Path(sys.executable).parent
+STOCK_STUBS = "import ipens_plugin.compat as c; c.fast_external_method_stubs = lambda: None; "
 
 
 def _edit_json(path: Path, change: Callable[[dict], None]) -> None:
@@ -102,11 +104,14 @@ def main() -> None:
         print(f"machine: {_cpu_name()}, {os.cpu_count()} cores; "
               f"load average at start {os.getloadavg()[0]:.1f}; scene: {args.frames} frames 320x240")
         floor, floor_cpu, _ = _timed([sys.executable, "-c", "import nerfstudio.scripts.train"], root)
+        stock, stock_cpu, _ = _timed([sys.executable, "-c", STOCK_STUBS + "import nerfstudio.scripts.train"], root)
         clean, clean_cpu, code = _timed([str(BIN / "ipens-check"), str(pristine), "--prompts",
                                          str(pristine / "prompts.json"), "--json"], root)
         print(f"floor (python + import of ns-train's modules): {floor:.1f} s wall, {floor_cpu:.1f} s CPU; "
               f"ipens-check of the clean scene (rear frames included): {clean:.2f} s wall, {clean_cpu:.2f} s CPU, "
               f"exit {code}")
+        print(f"floor with nerfstudio's stock external-method stubs (ipens_plugin/compat.py "
+              f"fast_external_method_stubs off): {stock:.1f} s wall, {stock_cpu:.1f} s CPU, {stock / floor:.2f}x")
         print(f"{'fault':<22} {'ipens-check wall/CPU s':>22} {'exit':>4} {'ns-train wall/CPU s':>20} {'exit':>4} "
               f"{'output dir':>10}")
         for name, make in FAULTS.items():

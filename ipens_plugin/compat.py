@@ -7,6 +7,9 @@ nerfstudio fixes the problem upstream.
 from __future__ import annotations
 
 import contextlib
+import inspect
+import sys
+import types
 from typing import Iterator
 
 import torch
@@ -43,6 +46,37 @@ def allow_nerfstudio_checkpoints() -> None:
     safe = [np.dtype, np.ndarray, np.core.multiarray.scalar, np.core.multiarray._reconstruct]
     safe += [type(np.dtype(name)) for name in ("float32", "float64", "int32", "int64", "bool")]
     torch.serialization.add_safe_globals(safe)
+
+
+def frame_walk_stack(context: int = 1) -> list[inspect.FrameInfo]:
+    """`inspect.stack()` without looking up source: each frame's code file name, line and function.
+
+    `inspect.stack()` resolves every frame's source file, which for the import machinery's
+    frozen frames means a scan of all of `sys.modules`, per frame, per call. `context` is
+    accepted for the same signature; no source lines are read.
+    """
+    frame, out = sys._getframe(1), []
+    while frame is not None:
+        code = frame.f_code
+        out.append(inspect.FrameInfo(frame, code.co_filename, frame.f_lineno, code.co_name, None, None))
+        frame = frame.f_back
+    return out
+
+
+def fast_external_method_stubs() -> None:
+    """Make nerfstudio's start-up build its "install me" stubs without resolving source files.
+
+    Importing nerfstudio's method configs (every ns-train, ns-export, ns-viewer) builds one stub
+    config per known external method (26 in 1.1.x), and each stub calls `inspect.stack()` only
+    to read which function built it. Measured on 2 cores while a training ran beside it:
+    importing nerfstudio's exporter took 26-35 s, 13-15 s with the stubs reading the stack by
+    a frame walk (benchmarks/bench_checks.py prints the figures for ns-train). Run before nerfstudio's
+    method configs finish importing: nerfstudio loads the `nerfstudio.method_configs` entry
+    points (this plugin's methods) before it builds the stubs.
+    """
+    from nerfstudio.configs import external_methods
+
+    external_methods.inspect = types.SimpleNamespace(stack=frame_walk_stack)  # type: ignore[assignment]
 
 
 class UnavailableLPIPS(nn.Module):

@@ -21,7 +21,7 @@ from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from ipens_plugin.compat import default_device_type
+from ipens_plugin.compat import default_device_type, fast_external_method_stubs
 from ipens_plugin.datamanager import IPENSDataManagerConfig
 from ipens_plugin.fused_adam import FusedAdamOptimizerConfig
 from ipens_plugin.model import IPENSModelConfig
@@ -30,6 +30,8 @@ from ipens_plugin.trainer import IPENSTrainerConfig
 from ipens_plugin.viewer.panel import IPENSViewerPanel
 
 LOCAL_VIEWER_HOST = "127.0.0.1"
+
+fast_external_method_stubs()  # nerfstudio loads this module just before it builds those stubs
 
 
 def _optimizers(max_steps: int, field_lr: float = 1e-2) -> dict:
