@@ -11,6 +11,7 @@ import threading
 import time
 from collections import deque
 from contextlib import contextmanager
+from datetime import timedelta
 from pathlib import Path
 from typing import Iterable, Iterator, Optional, Sequence, TypeVar
 
@@ -184,12 +185,22 @@ def pair_by_timestamp(
 
 @contextmanager
 def _played_frames(rs, path: Path) -> Iterator[Iterator[tuple[bool, float, object]]]:
-    """The recording's colour and depth frames as (is_colour, timestamp_ms, frame), played as fast as they are read."""
+    """The recording's colour and depth frames as (is_colour, timestamp_ms, frame), played as fast as they are read.
+
+    Two races of librealsense's playback are closed here. The file is read from the moment the
+    first sensor starts, and a frame of a sensor not started yet is dropped: playback is paused
+    while the sensors start, then rewound and resumed. At the end of the file the playback
+    reports "stopped" while each stream's dispatcher may still hold frames for the callback:
+    the sensors are then closed on a helper thread (closing waits for those callbacks) while the
+    frames keep being read, and the stream ends once they all have been.
+    """
     device = _load(rs, path)
     playback = device.as_playback()
     playback.set_real_time(False)
     handed: queue.Queue = queue.Queue(maxsize=4)
     closing = threading.Event()
+    released = threading.Event()
+    sensors = []
 
     def on_frame(frame) -> None:
         frame.keep()
@@ -201,6 +212,14 @@ def _played_frames(rs, path: Path) -> Iterator[Iterator[tuple[bool, float, objec
             except queue.Full:
                 continue
 
+    def release() -> None:
+        for sensor in sensors:
+            sensor.stop()
+            sensor.close()
+        released.set()
+
+    releaser = threading.Thread(target=release, daemon=True)
+
     def read() -> Iterator[tuple[bool, float, object]]:
         idle_s = 0.0
         while idle_s < 5.0:
@@ -208,24 +227,32 @@ def _played_frames(rs, path: Path) -> Iterator[Iterator[tuple[bool, float, objec
                 yield handed.get(timeout=0.2)
                 idle_s = 0.0
             except queue.Empty:
-                if playback.current_status() == rs.playback_status.stopped and handed.empty():
-                    return
-                idle_s += 0.2
+                if released.is_set():
+                    if handed.empty():
+                        return
+                elif playback.current_status() == rs.playback_status.stopped:
+                    if releaser.ident is None:
+                        releaser.start()
+                else:
+                    idle_s += 0.2
 
-    sensors = []
+    playback.pause()
     for sensor in device.query_sensors():
         profiles = _wanted_profiles(rs, sensor)
         if profiles:
             sensor.open(profiles)
             sensor.start(on_frame)
             sensors.append(sensor)
+    playback.seek(timedelta(0))
+    playback.resume()
     try:
         yield read()
     finally:
-        closing.set()
-        for sensor in sensors:
-            sensor.stop()
-            sensor.close()
+        closing.set()  # a callback still waiting returns without handing its frame over
+        if releaser.ident is not None:
+            releaser.join()
+        else:
+            release()
 
 
 def _frameset(rs, colour, depth):
