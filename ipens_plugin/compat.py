@@ -48,12 +48,12 @@ def allow_nerfstudio_checkpoints() -> None:
     torch.serialization.add_safe_globals(safe)
 
 
-def frame_walk_stack(context: int = 1) -> list[inspect.FrameInfo]:
+def frame_walk_stack() -> list[inspect.FrameInfo]:
     """`inspect.stack()` without looking up source: each frame's code file name, line and function.
 
     `inspect.stack()` resolves every frame's source file, which for the import machinery's
-    frozen frames means a scan of all of `sys.modules`, per frame, per call. `context` is
-    accepted for the same signature; no source lines are read.
+    frozen frames means a scan of all of `sys.modules`, per frame, per call. No source lines
+    are read (nerfstudio's stubs call it without arguments and read only `function`).
     """
     frame, out = sys._getframe(1), []
     while frame is not None:

@@ -290,8 +290,8 @@ def test_pairing_by_timestamp_leaves_a_colour_frame_without_its_lost_depth_frame
 
 def test_pairing_by_timestamp_waits_for_a_stream_that_runs_behind():
     """Playback feeds each stream from its own thread, so colour can arrive a dozen frames before
-    the depth of the same instant (how CI lost a depth frame): every colour frame still gets its
-    depth, whichever stream is ahead; a stream that stops only holds `max_waiting` frames."""
+    the depth of the same instant: every colour frame still gets its depth, whichever stream is
+    ahead; a stream that stops only holds `max_waiting` frames."""
     n, lag = 30, 12
     colour = [(True, 33.0 * k, f"c{k}") for k in range(n)]
     depth = [(False, 33.0 * k + 1.0, f"d{k}") for k in range(n)]
