@@ -124,6 +124,22 @@ def test_curled_cross_section_unrolls_in_the_midrib_chart() -> None:
     assert abs(np.corrcoef(across, u)[0, 1]) > 0.99
 
 
+def test_tightly_rolled_blade_keeps_its_width_through_the_smoothing() -> None:
+    # a rice blade 1.1 cm wide rolled 300 deg (radius 2.1 mm, under the 2.8 mm smoothing patch): the quadric fit
+    # pulled the roll's points across it and the blade read 35 % narrow; the smoothing now moves no point further
+    # than the noise explains
+    rng = np.random.default_rng(21)
+    width, length, theta = 1.1, 20.0, np.radians(300.0)
+    radius = width / theta
+    n = int(width * length * 400)
+    arc, x = (rng.random(n) - 0.5) * width, rng.random(n) * length
+    angle = arc / radius
+    pts = np.stack([x, radius * np.sin(angle), radius * (1.0 - np.cos(angle))], 1)
+    row = compute_traits(pts, "leaf", "cm")
+    assert row["width"] == pytest.approx(width, rel=0.08)
+    assert row["area"] == pytest.approx(width * length, rel=0.08)
+
+
 def test_noise_widens_the_smoothing_patch_and_the_mesh_voxel() -> None:
     rng = np.random.default_rng(6)
     pts = strip(10.0, 1.2, 4800, rng)

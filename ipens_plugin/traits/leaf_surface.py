@@ -56,6 +56,11 @@ MLS_MIN_RADIUS_VOXELS = 3.5
 voxel): a radius, not a neighbour count, so that a sparser sample of the same leaf is smoothed over the same patch
 (real maize leaves at half their points: flat spread -2.7 % with 40 neighbours, -2.2 % with the radius)."""
 MLS_MIN_NEIGHBOURS = 12
+MLS_MAX_MOVE_SIGMAS = 3.0
+"""No point moves further than 3 sigma in the smoothing: a blade rolled tighter than the patch (a 300 deg roll of
+2 mm radius) falls into its own patch from the far side, and the quadric pulled it across the roll (generated
+rolled leaves read 38 % narrow, 40 % small; with the cap 5.6 % and 4.0 %). 2 sigma also cut what 2 mm noise needs
+(area 4.1 -> 9.8 %); 3 sigma kept it (4.5 %) and left the real maize leaves' consistency as it was (within 0.4 %)."""
 MLS_MAX_NEIGHBOURS = 400
 MESH_NOISE_VOXELS = 1.5
 """Mesh vertices at least 1.5 sigma apart (see `smooth_sheet`)."""
@@ -137,7 +142,8 @@ def smooth_sheet(points: np.ndarray, dense: np.ndarray, voxel: float) -> Tuple[n
 
     Points move onto their local quadric (`preprocess.project_to_local_quadrics`), not a plane, because a
     plane fit over a curled blade pulls its sides to the chord (a U-shaped rice blade lost 14 % of its
-    width). The patch grows with the noise to a radius of MLS_NOISE_RADII sigma. What scatter the fit
+    width). The patch grows with the noise to a radius of MLS_NOISE_RADII sigma, and no point moves further than
+    MLS_MAX_MOVE_SIGMAS sigma (a tight roll inside the patch is not noise). What scatter the fit
     leaves (sigma sqrt(6 / k)) crumples a mesh whose edges are not much longer, and ARAP unfolds the
     crumples into width (2 mm noise: +36 %), so the vertices are then down-sampled at a voxel edge of at
     least MESH_NOISE_VOXELS sigma, or at `voxel`, or not at all: whichever first keeps MESH_MIN_VERTICES.
@@ -146,7 +152,8 @@ def smooth_sheet(points: np.ndarray, dense: np.ndarray, voxel: float) -> Tuple[n
     spacing = mean_spacing(points)
     radius = max(MLS_NOISE_RADII * sigma, MLS_MIN_RADIUS_VOXELS * voxel)
     k = int(np.clip(np.pi * (radius / max(spacing, 1e-12)) ** 2, MLS_MIN_NEIGHBOURS, MLS_MAX_NEIGHBOURS))
-    smooth = project_to_local_quadrics(points, min(k, len(points)), iterations=2)
+    smooth = project_to_local_quadrics(points, min(k, len(points)), iterations=2,
+                                       max_move=MLS_MAX_MOVE_SIGMAS * sigma)
     for edge in (max(voxel, MESH_NOISE_VOXELS * sigma), voxel):
         vertices = voxel_downsample(smooth, edge)
         if len(vertices) >= MESH_MIN_VERTICES:

@@ -132,15 +132,20 @@ def project_to_local_planes(points: np.ndarray, k: int = 40, iterations: int = 2
     return pts
 
 
-def project_to_local_quadrics(points: np.ndarray, k: int = 40, iterations: int = 1) -> np.ndarray:
+def project_to_local_quadrics(points: np.ndarray, k: int = 40, iterations: int = 1,
+                              max_move: Optional[float] = None) -> np.ndarray:
     """Move each point onto the least-squares quadric height field of its k nearest neighbours (MLS, degree 2).
 
     For solids: a plane fit over a curved patch sits inside the surface (by about r^2 / 2R for a
     patch of radius r on a surface of radius R), so plane projection shrinks a grain or spike; the
     quadric h = c0 + c1 x + c2 y + c3 x^2 + c4 xy + c5 y^2 in the patch's PCA frame follows the
     curvature and removes only the scatter across the surface.
+
+    max_move: no point ends further than this from where it started. Where the patch spans more of the
+    surface than a height field can follow (a blade rolled tighter than the patch, whose far side falls
+    into it), the fit pulls points across the roll by far more than the noise that smoothing removes.
     """
-    pts = np.asarray(points, dtype=np.float64)
+    original = pts = np.asarray(points, dtype=np.float64)
     k = min(k, len(pts))
     if k < 10:
         return pts.copy()
@@ -157,4 +162,8 @@ def project_to_local_quadrics(points: np.ndarray, k: int = 40, iterations: int =
         own_design = np.stack([np.ones_like(ox), ox, oy, ox * ox, ox * oy, oy * oy], axis=-1)
         height = np.einsum("ni,ni->n", own_design, coef)
         pts = centroid + ox[:, None] * frame[:, 0] + oy[:, None] * frame[:, 1] + height[:, None] * frame[:, 2]
+        if max_move is not None:
+            move = pts - original
+            length = np.linalg.norm(move, axis=1, keepdims=True)
+            pts = original + move * np.minimum(1.0, max_move / np.maximum(length, 1e-300))
     return pts
