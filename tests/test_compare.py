@@ -69,3 +69,16 @@ def test_bad_rows_are_refused(scored, tmp_path, capsys):
     assert compare.main([str(scene), "no-equals-sign"]) == 2
     assert compare.main([str(scene), f"missing={tmp_path}"]) == 2
     assert "segmentation.csv is missing" in capsys.readouterr().err
+
+
+def test_the_scenes_true_points_score_the_trait_estimators_alone(scored, tmp_path):
+    # gt/surface.ply carries instance ids but no labels: each id takes the scene's class for its trait rule (it was
+    # scored as "other", a closed solid: leaves got no width and a solid's area)
+    scene, _ = scored
+    out = tmp_path / "eval"
+    assert evaluate.main([str(scene / "gt" / "surface.ply"), str(scene), "--output", str(out), "--quiet"]) == 0
+    errors = compare.trait_median_errors(out)
+    for trait in ("area", "length", "width"):
+        error, measured, missing = errors[(trait, "leaf")]
+        assert measured > 0 and missing == 0 and error < 0.1, (trait, error, measured, missing)
+    assert compare.class_iou(out)["leaf"] == pytest.approx(1.0)

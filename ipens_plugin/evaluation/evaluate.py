@@ -4,7 +4,8 @@ EXPORT: a folder with instances.ply + instances.json (docs/formats.md §4) and, 
 (otherwise the traits are computed). SCENE: a folder from `ipens-synth` with gt/surface.ply
 (x y z, red green blue, instance) and gt/instances.json ({"units", "instances": [{"id", "class",
 "traits"}]}). Predicted ids are the prompts' target ids, which are the scene's instance ids; rows
-are matched by id.
+are matched by id. An id the cloud carries no label for takes the scene's class for its trait rule, so
+`ipens-eval SCENE/gt/surface.ply SCENE` scores the trait estimators alone, on the true organ points.
 
 Writes OUT/segmentation.csv (per class and per instance: IoU, precision, recall, F1, like the
 paper's Tables 5-6), OUT/traits_eval.csv (RMSE, MAE, R^2, median relative error per trait and
@@ -28,7 +29,7 @@ import tyro
 from ipens_plugin.cli import run_command
 from ipens_plugin.formats.atomic import atomic_path, atomic_write_text
 from ipens_plugin.evaluation.metrics import class_scores, instance_scores, point_set_scores, trait_errors
-from ipens_plugin.formats.instances import PlyError, read_labelled_cloud, read_ply_vertices
+from ipens_plugin.formats.instances import UNKNOWN_LABEL, PlyError, read_labelled_cloud, read_ply_vertices
 from ipens_plugin.formats.traits_csv import read_traits_csv
 from ipens_plugin.traits.table import organ_rule
 
@@ -152,7 +153,8 @@ def run(args: EvalArgs) -> int:
     else:
         from ipens_plugin.traits.table import traits_rows
 
-        rows = traits_rows(pred.points, pred.instance, pred.labels_by_id, pred.units, progress=not args.quiet)
+        labels = {i: classes.get(i, label) if label == UNKNOWN_LABEL else label for i, label in pred.labels_by_id.items()}
+        rows = traits_rows(pred.points, pred.instance, labels, pred.units, progress=not args.quiet)
     predicted = {int(r["id"]): r for r in rows}
     pairs: List[Tuple[str, str, int, float, float]] = []
     for i in ids:
