@@ -2,7 +2,8 @@
 # The whole IPENS job on a generated rice plant, scored against the scene's truth twice from one trained field:
 #   1. masks grown from the recorded clicks by the weight-free segmenter (no checkpoint needed), lifted;
 #   2. the scene's true 2D masks through the `masks` segmenter, lifted: what a perfect 2D segmenter such as
-#      SAM2 would feed the pipeline.
+#      SAM2 would feed the pipeline;
+# and beside them the trait estimators alone, on the scene's true organ points (3D IoU 1 by construction).
 # Set up, generate, train ipens-lite and segment + lift (1), lift again (2), export organ point clouds and
 # traits of both, score both, print them side by side. Every run writes new timestamped outputs under
 # demo_data/; nothing is overwritten.
@@ -34,7 +35,11 @@ for row in clicks true-masks; do
   ipens-eval "$export_dir" "$scene" --output "$export_dir/eval" --quiet
   rows+=("$row=$export_dir/eval")
 done
+stage "scoring the trait estimators on the scene's true organ points"
+ipens-eval "$scene/gt/surface.ply" "$scene" --output "demo_data/true-points-$stamp/eval" --quiet
+rows+=("true-points=demo_data/true-points-$stamp/eval")
 echo
+echo "Columns: masks grown from the clicks; the true 2D masks; the scene's true 3D organ points (traits only)."
 ipens-compare "$scene" "${rows[@]}"
 echo
 stage "done"
