@@ -7,7 +7,7 @@ import pytest
 from ipens_plugin.formats.prompts import parse_prompts
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.formats.label_images import MasksError
-from ipens_plugin.segmenters.masks import PrecomputedMasksSegmenter
+from ipens_plugin.segmenters.masks import UNKNOWN_IDS_DETAILED, PrecomputedMasksSegmenter, unknown_ids_summary
 from segmenter_helpers import moving_discs, prompts_doc, write_dataset
 
 W, H = 48, 32
@@ -98,3 +98,13 @@ def test_cache_key_follows_the_files(scene):
     before = segmenter.cache_key()
     cv2.imwrite(str(masks_dir / "frame_00001.png"), _labels(7))
     assert segmenter.cache_key() != before
+
+
+def test_unknown_ids_summary_names_every_id_and_details_the_first_few():
+    # the demo's true masks hold 39 organs the prompts leave out: one line per id with its files was a wall of text
+    unknown = {i: [f"frame_{k:05d}.png" for k in range(i % 3 + 1)] for i in range(20, 59)}
+    text = unknown_ids_summary(unknown)
+    assert text.count("e.g.") == UNKNOWN_IDS_DETAILED
+    assert all(str(i) in text for i in unknown)
+    assert f"and {len(unknown) - UNKNOWN_IDS_DETAILED} more" in text and len(text) < 500
+    assert unknown_ids_summary({5: ["a.png"]}) == "5 (in 1 file, e.g. a.png)"

@@ -42,9 +42,18 @@ def ids_not_among(labels: np.ndarray, targets: Collection[int]) -> List[int]:
     return sorted({int(v) for v in np.unique(labels) if v != 0} - set(targets))
 
 
+UNKNOWN_IDS_DETAILED = 5
+"""Ids listed with their files; the rest by id alone (masks of a whole scene's organs can hold dozens)."""
+
+
 def unknown_ids_summary(unknown: Dict[int, List[str]]) -> str:
-    """"5 (in 12 files, e.g. frame_00000.png), ...": ids not among the targets, by the mask files holding them."""
-    return ", ".join(f"{v} (in {len(files)} files, e.g. {files[0]})" for v, files in sorted(unknown.items()))
+    """"5 (in 12 files, e.g. frame_00000.png), ... and 3 more: 9, 11, 12": ids not among the targets, the first
+    UNKNOWN_IDS_DETAILED with the mask files holding them."""
+    ids = sorted(unknown)
+    text = ", ".join(f"{v} (in {len(unknown[v])} file{'s' if len(unknown[v]) > 1 else ''}, e.g. {unknown[v][0]})"
+                     for v in ids[:UNKNOWN_IDS_DETAILED])
+    rest = ids[UNKNOWN_IDS_DETAILED:]
+    return text + (f" and {len(rest)} more: {', '.join(map(str, rest))}" if rest else "")
 
 
 def no_mask_error(masks_dir: Path, stems: Sequence[str]) -> MasksError:
