@@ -218,6 +218,31 @@ def _bin_centroids(points: np.ndarray, coord: np.ndarray, bin_width: float, min_
     return sums[ok] / counts[ok][:, None]
 
 
+MAIN_BRANCH_RADII = 3.0
+"""Points within 3 median path distances of the longest geodesic path belong to the main branch: a stem's
+shortest path hugs one side, so its far side lies about 2 radii away (median distance ~1 radius)."""
+
+
+def main_branch(points: np.ndarray, k: int = 8) -> np.ndarray:
+    """The points along a branched organ's longest geodesic path, its side branches left out.
+
+    A rice main tiller's instance holds its culm and the panicle; the centreline's bins, by geodesic distance
+    from the base, then hold points of several panicle branches, and their centroids zig-zag between them (the
+    demo scene's main tiller read 66.0 cm for its 52.3 cm of culm and rachis; 53.7 cm on this branch). The
+    points within MAIN_BRANCH_RADII median distances of the path are kept; an unbranched organ keeps them all.
+    The path ends where the organ reaches furthest from its base: a side branch that reaches further than the
+    main axis's tip is followed instead (a generated panicle with 6 cm branches near its tip read 9 % long).
+    """
+    graph = knn_graph(points, k)
+    start = int(np.argmax(dijkstra(graph, indices=0)))
+    distance, predecessor = dijkstra(graph, indices=start, return_predecessors=True)
+    path = [int(np.argmax(distance))]
+    while predecessor[path[-1]] >= 0:
+        path.append(int(predecessor[path[-1]]))
+    offset, _ = cKDTree(points[path]).query(points)
+    return points[offset <= MAIN_BRANCH_RADII * np.median(offset)]
+
+
 def centerline(points: np.ndarray, spacing: float, bin_width: Optional[float] = None, iterations: int = 2,
                k: int = 8) -> Centerline:
     """Midrib / axis of an elongated organ (see module docstring). bin_width defaults to max(3 x spacing, L/200)."""

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from ipens_plugin.formats.instances import read_labelled_cloud
 from ipens_plugin.formats.traits_csv import write_traits_csv
 from ipens_plugin.traits.leaf_surface import leaf_surface, smooth_sheet
-from ipens_plugin.traits.length import Centerline, centerline, paper_walk_length
+from ipens_plugin.traits.length import Centerline, centerline, main_branch, paper_walk_length
 from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
                                             project_to_local_quadrics)
@@ -178,7 +178,7 @@ def _leaf(points: np.ndarray, line: Optional[Centerline], spacing: float, voxel:
 
 
 def _length(points: np.ndarray, spacing: float) -> Dict[str, float]:
-    return {"length": centerline(points, spacing).length}
+    return {"length": centerline(main_branch(points), spacing).length}
 
 
 def _walk(points: np.ndarray) -> Dict[str, float]:
