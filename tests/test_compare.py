@@ -82,3 +82,26 @@ def test_the_scenes_true_points_score_the_trait_estimators_alone(scored, tmp_pat
         error, measured, missing = errors[(trait, "leaf")]
         assert measured > 0 and missing == 0 and error < 0.1, (trait, error, measured, missing)
     assert compare.class_iou(out)["leaf"] == pytest.approx(1.0)
+
+
+def test_trait_limits_blame_the_clouds_only_where_the_true_points_measure_well():
+    exact = {("area", "leaf"): (0.03, 14, 0), ("volume", "grain"): (0.25, 50, 0), ("width", "leaf"): (0.03, 14, 0)}
+    first = {("area", "leaf"): (0.27, 13, 1), ("volume", "grain"): (7.6, 7, 44), ("width", "leaf"): (0.04, 13, 1)}
+    lines = compare.trait_limits(first, exact)
+    assert len(lines) == 3
+    area, volume, width = lines
+    assert "leaf area: 27 %" in area and "organ clouds" in area
+    assert "estimator too: 25 %" in volume
+    assert "neither by much" in width
+    assert compare.trait_limits({("area", "leaf"): (0.0, 0, 14)}, exact) == []  # nothing measured: no line
+
+
+def test_report_explains_each_rows_traits_against_the_true_points_row(scored, capsys):
+    scene, folders = scored
+    assert compare.main([str(scene), f"no-grains={folders['no-grains']}", f"truth={folders['truth']}"]) == 0
+    text = capsys.readouterr().out
+    assert "What limits the traits of 'no-grains':" in text and "What limits the traits of 'truth'" not in text
+    explained = text.split("What limits the traits of 'no-grains':")[1].strip().splitlines()
+    # the same leaf and stem points in both rows: the same figures, so neither is blamed; no grain was exported
+    assert explained and all("neither by much" in line for line in explained)
+    assert not any("grain" in line for line in explained)

@@ -5,7 +5,9 @@ recorded clicks and once from the scene's true 2D masks (what a perfect 2D segme
 would hand the pipeline), and scores both with `ipens-eval`. This prints the two scores next to each
 other with the organs' widths in pixels, and says, class by class, which half of the pipeline
 limits the result: the 2D masks (the true masks do much better) or the field and lifting (even the
-true masks do not). EVAL folders are `ipens-eval --output` folders (segmentation.csv,
+true masks do not). Given a row of the scene's true organ points (every class at IoU 1: `ipens-eval
+SCENE/gt/surface.ply SCENE`), it also says, trait by trait, whether each other row's error is the trait
+estimator's or the organs' reconstruction's. EVAL folders are `ipens-eval --output` folders (segmentation.csv,
 traits_eval.csv).
 """
 
@@ -93,6 +95,32 @@ def limiting_parts(first: Dict[str, float], truth: Dict[str, float], widths: Dic
     return lines
 
 
+EXACT_IOU = 0.999
+"""A row whose every class has this IoU scored the true organ points themselves: its trait errors are the
+estimators' own."""
+ESTIMATOR_LIMIT = 0.1
+"""A trait whose error on the true organ points is above 10 % is limited by its estimator too."""
+
+
+def trait_limits(first: Dict[Tuple[str, str], Tuple[float, int, int]],
+                 exact: Dict[Tuple[str, str], Tuple[float, int, int]]) -> List[str]:
+    """One line per trait saying whether the first row's error is the estimator's or the reconstruction's, judged
+    against a row of the true organ points."""
+    lines = []
+    for key in sorted(set(first) & set(exact)):
+        (ours, measured, _), (best, exact_measured, _) = first[key], exact[key]
+        if not measured or not exact_measured:
+            continue
+        if best > ESTIMATOR_LIMIT:
+            why = f"the trait estimator too: {100 * best:.0f} % even on the true organ points"
+        elif ours > 2 * best:
+            why = f"the organ clouds (2D masks, field, lifting), not the estimator: {100 * best:.0f} % on the true organ points"
+        else:
+            why = f"neither by much: {100 * best:.0f} % on the true organ points"
+        lines.append(f"  {key[1]} {key[0]}: {100 * ours:.0f} % is limited by {why}")
+    return lines
+
+
 def report(scene: Path, rows: Sequence[Tuple[str, Path]]) -> str:
     """The side-by-side text."""
     widths = organ_widths_px(scene)
@@ -115,6 +143,11 @@ def report(scene: Path, rows: Sequence[Tuple[str, Path]]) -> str:
         lines.append(f"  {key[1]} {key[0]}".ljust(24) + "".join(cells))
     if len(rows) > 1:
         lines += ["", f"What limits '{names[0]}':", *limiting_parts(ious[0], ious[1], widths)]
+    exact = next((k for k, iou in enumerate(ious) if iou and min(iou.values()) >= EXACT_IOU), None)
+    if exact is not None:
+        for k, name in enumerate(names):
+            if k != exact:
+                lines += ["", f"What limits the traits of '{name}':", *trait_limits(traits[k], traits[exact])]
     return "\n".join(lines)
 
 
