@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from ipens_plugin.formats.instances import write_instances
+from ipens_plugin.synth import organs as og
 from ipens_plugin.traits.leaf import arap_flatten, leaf_width, robust_section_widths
 from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
@@ -154,37 +155,22 @@ def test_stem_length_and_rules() -> None:
     assert {"volume", "area", "length"} <= set(other)
 
 
-def tube(axis: np.ndarray, radius: float, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n points on a tube of `radius` around the polyline `axis` [M, 3] (uniform along its arc)."""
-    seg = np.diff(axis, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
-    s = rng.random(n) * cum[-1]
-    j = np.minimum(np.searchsorted(cum, s, side="right") - 1, len(seg) - 1)
-    t = seg[j] / np.linalg.norm(seg[j], axis=1, keepdims=True)
-    u = np.cross(t, [0.3, 0.5, 0.8])
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(t, u)
-    angle = rng.random(n) * 2 * np.pi
-    centre = axis[j] + ((s - cum[j]) / np.linalg.norm(seg[j], axis=1))[:, None] * seg[j]
-    return centre + radius * (np.cos(angle)[:, None] * u + np.sin(angle)[:, None] * v)
-
-
 def test_branched_stem_is_measured_along_its_main_axis() -> None:
     # a culm of 30 cm, a rachis bending over 15 cm and six side branches along it, 6 cm long at its base to 1.5 cm
     # near its tip (a rice main tiller with its panicle): the centreline's bins held points of several branches,
-    # and their centroids zig-zagged between them (64.7 cm read for 45.0)
-    rng = np.random.default_rng(9)
+    # and their centroids zig-zagged between them (65.7 cm read for 45.0)
     angle = np.linspace(0.0, np.pi / 2, 30)
     rachis = np.stack([10 / np.pi * (1 - np.cos(angle)) * 3, np.zeros(30), 30 + 30 / np.pi * np.sin(angle)], 1)
     axis = np.vstack([[[0.0, 0.0, 0.0]], rachis])
-    parts = [tube(axis, 0.15, 12000, rng)]
+    tubes = [og.make_tube(axis, np.full(len(axis), 0.15))]
     for k in range(6):
         base = rachis[4 + 4 * k]
-        direction = np.array([np.cos(k), np.sin(k), -0.5])
-        length = 6.0 - 0.9 * k
-        parts.append(tube(np.stack([base, base + length * direction / np.linalg.norm(direction)]), 0.05, 1500, rng))
-    truth = 30.0 + float(np.linalg.norm(np.diff(rachis, axis=0), axis=1).sum())
-    row = compute_traits(np.concatenate(parts), "stem", "cm")
+        direction = og.unit(np.array([np.cos(k), np.sin(k), -0.5]))
+        tubes.append(og.make_tube(np.stack([base, base + (6.0 - 0.9 * k) * direction]), np.full(2, 0.05)))
+    points, _, _ = og.sample_surface([v for v, _ in tubes], [f for _, f in tubes], list(range(1, 8)),
+                                     np.random.default_rng(9), n_points=18000)
+    row = compute_traits(points, "stem", "cm")
+    truth = og.polyline_length(axis)
     assert row["length"] == pytest.approx(truth, rel=0.04)
 
 

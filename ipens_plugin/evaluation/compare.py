@@ -102,13 +102,13 @@ ESTIMATOR_LIMIT = 0.1
 """A trait whose error on the true organ points is above 10 % is limited by its estimator too."""
 
 
-def trait_limits(first: Dict[Tuple[str, str], Tuple[float, int, int]],
+def trait_limits(row: Dict[Tuple[str, str], Tuple[float, int, int]],
                  exact: Dict[Tuple[str, str], Tuple[float, int, int]]) -> List[str]:
-    """One line per trait saying whether the first row's error is the estimator's or the reconstruction's, judged
-    against a row of the true organ points."""
+    """One line per trait saying whether a row's error is the estimator's or the organ clouds', judged against a
+    row of the true organ points."""
     lines = []
-    for key in sorted(set(first) & set(exact)):
-        (ours, measured, _), (best, exact_measured, _) = first[key], exact[key]
+    for key in sorted(set(row) & set(exact)):
+        (ours, measured, _), (best, exact_measured, _) = row[key], exact[key]
         if not measured or not exact_measured:
             continue
         if best > ESTIMATOR_LIMIT:

@@ -56,12 +56,12 @@ MLS_MIN_RADIUS_VOXELS = 3.5
 voxel): a radius, not a neighbour count, so that a sparser sample of the same leaf is smoothed over the same patch
 (real maize leaves at half their points: flat spread -2.7 % with 40 neighbours, -2.2 % with the radius)."""
 MLS_MIN_NEIGHBOURS = 12
+MLS_MAX_NEIGHBOURS = 400
 MLS_MAX_MOVE_SIGMAS = 3.0
 """No point moves further than 3 sigma in the smoothing: a blade rolled tighter than the patch (a 300 deg roll of
 2 mm radius) falls into its own patch from the far side, and the quadric pulled it across the roll (generated
 rolled leaves read 38 % narrow, 40 % small; with the cap 5.6 % and 4.0 %). 2 sigma also cut what 2 mm noise needs
 (area 4.1 -> 9.8 %); 3 sigma kept it (4.5 %) and left the real maize leaves' consistency as it was (within 0.3 %)."""
-MLS_MAX_NEIGHBOURS = 400
 MESH_NOISE_VOXELS = 1.5
 """Mesh vertices at least 1.5 sigma apart (see `smooth_sheet`)."""
 MESH_MIN_VERTICES = 150

@@ -218,6 +218,16 @@ def _bin_centroids(points: np.ndarray, coord: np.ndarray, bin_width: float, min_
     return sums[ok] / counts[ok][:, None]
 
 
+def geodesic_sweep(graph: csr_matrix) -> Tuple[np.ndarray, np.ndarray]:
+    """(geodesic distances from one end of the graph's geodesic diameter, their shortest-path predecessors).
+
+    Double sweep: the node furthest from node 0 is an end of the diameter (exactly so on a tree, closely on an
+    organ's k-NN graph); the node furthest from it is the other end.
+    """
+    end = int(np.argmax(dijkstra(graph, indices=0)))
+    return dijkstra(graph, indices=end, return_predecessors=True)
+
+
 MAIN_BRANCH_RADII = 3.0
 """Points within 3 median path distances of the longest geodesic path belong to the main branch: a stem's
 shortest path hugs one side, so its far side lies about 2 radii away (median distance ~1 radius)."""
@@ -233,9 +243,7 @@ def main_branch(points: np.ndarray, k: int = 8) -> np.ndarray:
     The path ends where the organ reaches furthest from its base: a side branch that reaches further than the
     main axis's tip is followed instead (a generated panicle with 6 cm branches near its tip read 9 % long).
     """
-    graph = knn_graph(points, k)
-    start = int(np.argmax(dijkstra(graph, indices=0)))
-    distance, predecessor = dijkstra(graph, indices=start, return_predecessors=True)
+    distance, predecessor = geodesic_sweep(knn_graph(points, k))
     path = [int(np.argmax(distance))]
     while predecessor[path[-1]] >= 0:
         path.append(int(predecessor[path[-1]]))
@@ -247,10 +255,7 @@ def centerline(points: np.ndarray, spacing: float, bin_width: Optional[float] = 
                k: int = 8) -> Centerline:
     """Midrib / axis of an elongated organ (see module docstring). bin_width defaults to max(3 x spacing, L/200)."""
     check_extent(points, 10)
-    graph = knn_graph(points, k)
-    d0 = dijkstra(graph, indices=0)
-    a = int(np.argmax(d0))
-    da = dijkstra(graph, indices=a)
+    da, _ = geodesic_sweep(knn_graph(points, k))
     geodesic = float(da.max())
     if geodesic <= 0:
         raise TraitError("degenerate shape (no extent)")
