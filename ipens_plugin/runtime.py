@@ -10,9 +10,12 @@
   process that shares its 2 cores with any other busy process slows down 10-30x: ipens-lite
   steps of 0.13 s took 2.8-3.2 s beside one other busy process, and a depth-refinement frame
   0.6 s took 27 s (Intel Xeon, 2 cores). With the short spin the step took 0.33 s there and
-  0.15 s on the quiet machine (a passive wait: 0.22 and 0.18 s). `ns-train` loads torch
-  before this package, so the demo, the tests and the trial runner set it in the environment
-  (docs/cpu.md).
+  0.15 s on the quiet machine (a passive wait: 0.22 and 0.18 s).
+
+`ns-train` imports nerfstudio and torch before it loads this plugin, too late for both, so
+`scripts/setup_env.sh` installs `ipens_runtime.pth` into the environment: Python's site module
+imports this module at every start-up, before any script (docs/cpu.md). The trial runner also
+sets the spin in its workers' environment, which may have been installed another way.
 """
 
 from __future__ import annotations

@@ -12,9 +12,6 @@ cd "$(dirname "$0")/.."
 started=$(date +%s)
 bash scripts/setup_env.sh
 export PATH="$PWD/.venv/bin:$PATH"
-# nerfstudio's own imports set off torch's deprecation notices (torch.jit.script, torch.cuda.amp) before IPENS is
-# loaded; they say nothing about this run. Every other warning, IPENS's own included, still shows.
-export PYTHONWARNINGS='ignore:`torch.jit.script` is deprecated:FutureWarning,ignore:`torch.cuda.amp.custom_:FutureWarning'
 stage() { echo "demo: $1 ($(( $(date +%s) - started )) s since start)"; }
 
 scene=demo_data/rice

@@ -54,3 +54,9 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$wanted" ]; then
   .venv/bin/python -m compileall -qq -j 0 .venv/lib >/dev/null || true
   echo "$wanted" > "$stamp"
 fi
+
+# Every Python process of .venv applies IPENS's process settings (ipens_plugin/runtime.py) at start-up: `ns-train`
+# imports nerfstudio and torch before it loads this plugin, too late for the OpenMP spin and for the deprecation
+# notices nerfstudio's imports set off. A .pth line is run by Python's site module before any script.
+site_packages=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+echo "import ipens_plugin.runtime" > "$site_packages/ipens_runtime.pth"

@@ -4,6 +4,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 IPENS_WITH_BROWSER=1 IPENS_WITH_SLURM=1 bash scripts/setup_env.sh
-# A short OpenMP spin: tests run commands side by side (ipens_plugin/runtime.py says why).
-export GOMP_SPINCOUNT="${GOMP_SPINCOUNT:-10000}"
 exec .venv/bin/python -m pytest -q -p no:cacheprovider tests "$@"
