@@ -232,6 +232,7 @@ import numpy as np
 import torch
 from nerfstudio.utils.eval_utils import eval_setup
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
+from ipens_plugin.surface.refine import DepthRefinement
 from ipens_plugin.surface.render_cache import RenderCache
 from ipens_plugin.surface.views import FieldViews
 
@@ -249,9 +250,28 @@ fresh, fresh_whole = uncached.render(1, box_training=box), uncached.render(1)
 with torch.no_grad():
     pipeline.model.field.mlp_head[2].bias += 1.0        # another field: its renders are not the old ones
 changed = views.render(1, box_training=box)
+hits_after_change = views.render_cache.hits
+# refinement: half of frame 1's opaque pixels, then all of them; only the second half is refined the second time
+refinement = DepthRefinement.in_cm(1.0)
+surfaces = [views.render(i, stride=2) for i in range(len(views))]
+occluders = [s.occluder_z_depth() for s in surfaces]
+opaque = (surfaces[1].accumulation >= 0.9) & np.isfinite(surfaces[1].points_dataset).all(axis=-1)
+pixels = np.flatnonzero(opaque)
+points = surfaces[1].points_dataset.reshape(-1, 3)[pixels].astype(np.float64)
+def request(views, chosen):
+    per_frame = [np.zeros(0, np.int64)] * len(surfaces)
+    per_frame[1] = chosen
+    at = np.searchsorted(pixels, chosen)
+    points_per_frame = [np.zeros((0, 3))] * len(surfaces)
+    points_per_frame[1] = points[at]
+    return views.refine_points(points_per_frame, per_frame, occluders, 2, refinement)[1]
+half = request(views, pixels[::2])
+reused_after_half = views.refined_reused
+full = request(views, pixels)
+reference = request(uncached, pixels)
 print(json.dumps({
     "hits_before_change": hits_before_change,
-    "hits_after_change": views.render_cache.hits,
+    "hits_after_change": hits_after_change,
     "again_same": bool(np.array_equal(again.points_dataset, segmenting.points_dataset)
                        and np.array_equal(again.rgb, segmenting.rgb)),
     "render_deterministic": bool(np.array_equal(fresh.rgb, segmenting.rgb)
@@ -261,13 +281,20 @@ print(json.dumps({
     "export_stride": exporting.stride,
     "changed_field_rerendered": bool(not np.array_equal(changed.rgb, segmenting.rgb)),
     "fields_cached": len([p for p in Path(sys.argv[2]).iterdir() if p.is_dir()]),
+    "refined_points": len(pixels),
+    "moved_share": float(np.mean(np.linalg.norm(reference - points, axis=1) > 1e-6)),
+    "reused_after_half": reused_after_half,
+    "reused_after_full": views.refined_reused,
+    "half_read_back": bool(np.array_equal(full[::2], half)),
+    "full_as_uncached": float(np.abs(full - reference).max()),
 }))
 """
 
 
 def test_render_cache_serves_the_export_from_the_segmenters_renders(trained, tmp_path):
     """A frame the weight-free segmenter rendered is read back, not rendered again, by the export (stride 2, no box)
-    of the same field; a changed field renders anew."""
+    of the same field; a changed field renders anew. Refined points are read back by pixel: a second request refines
+    only the pixels the first did not, and gets what an uncached refinement gives."""
     _, _, _, _, config = trained
     result = subprocess.run([sys.executable, "-c", _RENDER_CACHE_CHECK, str(config), str(tmp_path / "renders")],
                             capture_output=True, text=True, timeout=900)
@@ -278,3 +305,8 @@ def test_render_cache_serves_the_export_from_the_segmenters_renders(trained, tmp
     assert check["again_same"] and check["render_deterministic"]
     assert check["export_is_every_2nd"] and check["export_stride"] == 2
     assert check["changed_field_rerendered"] and check["fields_cached"] == 2
+    # refined points: the second request refines only the pixels the first did not, and reads the others back
+    assert check["refined_points"] > 100 and check["moved_share"] > 0.1  # the refinement moved points: not a no-op
+    assert check["reused_after_half"] == 0
+    assert check["reused_after_full"] == (check["refined_points"] + 1) // 2
+    assert check["half_read_back"] and check["full_as_uncached"] < 1e-5

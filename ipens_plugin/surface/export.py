@@ -94,6 +94,8 @@ class SurfacePoints:
     occluder_z_depth: List[np.ndarray]
     """Per frame, [H / stride, W / stride] rendered z-depth where the render is opaque, inf elsewhere."""
     stride: int
+    pixels: List[np.ndarray] = field(default_factory=list)
+    """Per frame, [M] int64 flat index of each point's pixel in the stride render (the refinement cache's key)."""
 
 
 @dataclass
@@ -136,6 +138,7 @@ def collect_surface_points(
         keep &= views.in_box(surface.points_dataset, aabb_training)
         out.points.append(surface.points_dataset[keep].astype(np.float64))
         out.colours.append(surface.rgb[keep])
+        out.pixels.append(np.flatnonzero(keep))
     return out
 
 
@@ -151,15 +154,18 @@ def refine_surface_points(
     if picked is None:
         picked = [np.ones(len(points), bool) for points in surface.points]
     refined = views.refine_points([points[pick] for points, pick in zip(surface.points, picked)],
+                                  [pixels[pick] for pixels, pick in zip(surface.pixels, picked)],
                                   surface.occluder_z_depth, surface.stride, refinement)
-    points, colours = [], []
-    for frame_points, frame_colours, pick, moved in zip(surface.points, surface.colours, picked, refined):
+    points, colours, pixels = [], [], []
+    for frame_points, frame_colours, frame_pixels, pick, moved in zip(surface.points, surface.colours, surface.pixels,
+                                                                      picked, refined):
         frame_points = frame_points.copy()
         frame_points[pick] = moved
         keep = ~pick | views.in_box(frame_points, aabb_training)
         points.append(frame_points[keep])
         colours.append(frame_colours[keep])
-    return replace(surface, points=points, colours=colours)
+        pixels.append(frame_pixels[keep])
+    return replace(surface, points=points, colours=colours, pixels=pixels)
 
 
 def collect_instance_points(

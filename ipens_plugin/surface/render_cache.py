@@ -8,6 +8,13 @@ key the camera (pose in the training frame, intrinsics, size), the stride and th
 in-box depth was rendered (`surface/box_depth.py`); any change renders anew. A render at
 stride 1 also answers requests at a coarser stride (every stride-th pixel of it).
 
+Beside each render, the frame's surface points refined against the photos (`surface/refine.py`)
+are kept by pixel (`<frame key>.refined.npz`, keyed also by the depth refined and the
+refinement's settings): refinement is per point, so a later request refines only the pixels
+no earlier one did. The segmenter's and the export's renders differ (stride, in-box depth), so
+this serves a second export of the same field (the demo's true-mask run, a re-export with
+other settings) and a second round of clicks on it.
+
 Entries are written to a temporary file and renamed into place, so a crash leaves no
 half-written file. Only the renders of the `keep_fields` most recently used fields are
 kept; older fields' folders are removed when a new field is first cached.
@@ -21,7 +28,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -66,6 +73,12 @@ def frame_key(camera_numbers: np.ndarray, stride: int, box: np.ndarray) -> str:
     return hashlib.sha256(repr(parts).encode()).hexdigest()[:24]
 
 
+def refined_key(frame: str, in_box: bool, refinement: object) -> str:
+    """Key of one frame's refined points: its render's `frame_key`, whether its in-box depth (True) or the whole
+    ray's was refined, and the refinement's settings (a dataclass whose repr holds them all)."""
+    return hashlib.sha256(repr((RENDER_CACHE_VERSION, frame, in_box, refinement)).encode()).hexdigest()[:24]
+
+
 class RenderCache:
     """Frame renders of trained fields under `root` (None: nothing is cached)."""
 
@@ -95,6 +108,32 @@ class RenderCache:
 
     def save(self, field_key: str, key: str, render: FrameRender) -> None:
         """Store `render`; a new field's folder first makes room by removing the least recently used ones."""
+        self._write(field_key, f"{key}.npz", rgb=render.rgb, depth=render.depth, accumulation=render.accumulation,
+                    box_depth=render.box_depth, box_accumulation=render.box_accumulation, box=render.box,
+                    stride=render.stride)
+
+    def load_refined(self, field_key: Optional[str], key: Optional[str]) -> Tuple[np.ndarray, np.ndarray]:
+        """(pixels [M] int64, ascending flat indices into the frame's render; points [M, 3] float64 refined) cached
+        for this frame, empty when none (or unreadable: those pixels are refined again)."""
+        empty = (np.zeros(0, np.int64), np.zeros((0, 3)))
+        if self.root is None or field_key is None or key is None:
+            return empty
+        try:
+            with np.load(self.root / field_key / f"{key}.refined.npz") as data:
+                pixels, points = data["pixels"].astype(np.int64), data["points"].astype(np.float64)
+        except (OSError, KeyError, ValueError):
+            return empty
+        if pixels.shape != (len(points),) or points.shape[1:] != (3,):
+            return empty
+        return pixels, points
+
+    def save_refined(self, field_key: str, key: str, pixels: np.ndarray, points: np.ndarray) -> None:
+        """Store a frame's refined points by pixel (every pixel refined so far: the entry is replaced)."""
+        order = np.argsort(pixels, kind="stable")
+        self._write(field_key, f"{key}.refined.npz", pixels=np.asarray(pixels, np.int64)[order],
+                    points=np.asarray(points, np.float64)[order])
+
+    def _write(self, field_key: str, name: str, **arrays: np.ndarray) -> None:
         if self.root is None:
             return
         folder = self.root / field_key
@@ -103,10 +142,8 @@ class RenderCache:
             folder.mkdir(parents=True, exist_ok=True)
         handle, temporary = tempfile.mkstemp(dir=folder, suffix=".npz.tmp")
         with os.fdopen(handle, "wb") as stream:
-            np.savez(stream, rgb=render.rgb, depth=render.depth, accumulation=render.accumulation,
-                     box_depth=render.box_depth, box_accumulation=render.box_accumulation, box=render.box,
-                     stride=render.stride)
-        os.replace(temporary, folder / f"{key}.npz")
+            np.savez(stream, **arrays)
+        os.replace(temporary, folder / name)
 
     def _prune(self) -> None:
         """Remove all but the `keep_fields - 1` most recently used field folders."""

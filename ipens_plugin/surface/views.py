@@ -24,7 +24,7 @@ from ipens_plugin.surface.refine import DepthRefinement, refine_frames
 from ipens_plugin.geometry.cameras import project_points
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.surface.frame_surface import FrameSurface
-from ipens_plugin.surface.render_cache import FrameRender, RenderCache, frame_key
+from ipens_plugin.surface.render_cache import FrameRender, RenderCache, frame_key, refined_key
 
 
 class FieldViews:
@@ -38,6 +38,8 @@ class FieldViews:
         self.render_cache = render_cache or RenderCache(None)
         self.field_key = field_key
         """Digest of the model's field weights, asked for at every render (training may have changed them)."""
+        self.refined_reused = 0
+        """Refined points read from the render cache instead of refined again (`refine_points`)."""
         self.frames: DatasetFrames = load_dataset_frames(data_dir)
         self.transform_3x4 = transform_3x4.detach().cpu().double()
         self.scale = float(scale)
@@ -85,15 +87,12 @@ class FieldViews:
         """Colour, depth and opacity of dataset frame `frame_index` every `stride`-th pixel, with the in-box
         depth and opacity of `box_training` ([2, 3], training frame; default the model's object box), from the
         render cache where this field already rendered it (at this stride, or at stride 1)."""
-        box = (self.model.object_aabb if box_training is None else box_training).detach().cpu().double().numpy()
-        camera = self.cameras[frame_index]
-        numbers = torch.cat([camera.camera_to_worlds.reshape(-1), camera.fx, camera.fy, camera.cx, camera.cy,
-                             camera.width.float(), camera.height.float()]).numpy()
+        box = self._box(box_training)
         field_key = self.field_key() if self.field_key is not None else None
         if field_key is not None:
             for source_stride in dict.fromkeys((stride, 1)):
                 if stride % source_stride == 0:
-                    cached = self.render_cache.load(field_key, frame_key(numbers, source_stride, box))
+                    cached = self.render_cache.load(field_key, self._frame_key(frame_index, source_stride, box))
                     if cached is not None:
                         return cached.every(stride)
         _, outputs = self.frame_outputs(frame_index, stride, torch.from_numpy(box).float().to(self.model.device))
@@ -107,8 +106,18 @@ class FieldViews:
             stride=stride,
         )
         if field_key is not None:
-            self.render_cache.save(field_key, frame_key(numbers, stride, box), render)
+            self.render_cache.save(field_key, self._frame_key(frame_index, stride, box), render)
         return render
+
+    def _box(self, box_training: Optional[torch.Tensor]) -> np.ndarray:
+        """[2, 3] the box whose in-box depth a render holds: `box_training`, or the model's object box."""
+        return (self.model.object_aabb if box_training is None else box_training).detach().cpu().double().numpy()
+
+    def _frame_key(self, frame_index: int, stride: int, box: np.ndarray) -> str:
+        camera = self.cameras[frame_index]
+        numbers = torch.cat([camera.camera_to_worlds.reshape(-1), camera.fx, camera.fy, camera.cx, camera.cy,
+                             camera.width.float(), camera.height.float()]).numpy()
+        return frame_key(numbers, stride, box)
 
     def render(self, frame_index: int, stride: int = 1, box_training: Optional[torch.Tensor] = None) -> FrameSurface:
         """Render dataset frame `frame_index`, every `stride`-th pixel in x and y.
@@ -139,17 +148,45 @@ class FieldViews:
         )
 
     def refine_points(
-        self, points_per_frame: List[np.ndarray], occluder_z_depth: List[np.ndarray], stride: int,
-        refinement: DepthRefinement,
+        self, points_per_frame: List[np.ndarray], pixels_per_frame: List[np.ndarray], occluder_z_depth: List[np.ndarray],
+        stride: int, refinement: DepthRefinement, box_training: Optional[torch.Tensor] = None,
     ) -> List[np.ndarray]:
         """Every frame's surface points (dataset frame) slid along their rays to where the photos agree.
 
-        `occluder_z_depth` are the frames' `FrameSurface.occluder_z_depth` at `stride`.
+        The points are those `render(frame, stride, box_training)` put at `pixels_per_frame` (flat indices into that
+        render, one per point); `occluder_z_depth` are the frames' `FrameSurface.occluder_z_depth` at `stride`.
+        Points this field already refined at those pixels with these settings come from the render cache
+        (`refined_reused` counts them); only the others are refined, and then cached.
         """
+        field_key = self.field_key() if self.field_key is not None else None
+        box = self._box(box_training)
+        plans = []
+        for frame, pixels in enumerate(pixels_per_frame):
+            key = None
+            if field_key is not None:
+                key = refined_key(self._frame_key(frame, stride, box), box_training is not None, refinement)
+            cached_pixels, cached_points = self.render_cache.load_refined(field_key, key)
+            at = np.minimum(np.searchsorted(cached_pixels, pixels), max(len(cached_pixels) - 1, 0))
+            hit = (cached_pixels[at] == pixels) if len(cached_pixels) else np.zeros(len(pixels), bool)
+            self.refined_reused += int(hit.sum())
+            plans.append((key, at, hit, cached_pixels, cached_points))
         photos = DatasetFrameSource(self.frames, cache_size=refinement.neighbour_count + 2)
-        return refine_frames(
-            points_per_frame, self.frames.c2w, self.frames.intrinsics, photos.image, occluder_z_depth, stride, refinement,
+        fresh = refine_frames(
+            [points[~plan[2]] for points, plan in zip(points_per_frame, plans)], self.frames.c2w,
+            self.frames.intrinsics, photos.image, occluder_z_depth, stride, refinement,
         )
+        out = []
+        for points, pixels, (key, at, hit, cached_pixels, cached_points), new in zip(
+            points_per_frame, pixels_per_frame, plans, fresh
+        ):
+            refined = np.empty((len(points), 3))
+            refined[hit] = cached_points[at[hit]]
+            refined[~hit] = new
+            if key is not None and (~hit).any():
+                self.render_cache.save_refined(field_key, key, np.concatenate([cached_pixels, pixels[~hit]]),
+                                               np.concatenate([cached_points, new]))
+            out.append(refined)
+        return out
 
     def in_box(self, points_dataset: np.ndarray, aabb_training: torch.Tensor) -> np.ndarray:
         """[...] bool: which dataset-frame points [..., 3] lie inside the training-frame box [2, 3]."""
@@ -160,14 +197,16 @@ class FieldViews:
     def refine_surfaces(
         self, surfaces: List[FrameSurface], aabb_training: torch.Tensor, min_opacity: float, refinement: DepthRefinement
     ) -> List[FrameSurface]:
-        """`surfaces` (one per frame, in order) with their opaque points inside the box refined along their rays."""
+        """`surfaces` (one per frame, in order, rendered with `box_training=aabb_training`) with their opaque points
+        inside the box refined along their rays."""
         chosen = [
             (s.accumulation >= min_opacity) & np.isfinite(s.points_dataset).all(axis=-1) & self.in_box(s.points_dataset, aabb_training)
             for s in surfaces
         ]
         refined = self.refine_points(
             [s.points_dataset[m].astype(np.float64) for s, m in zip(surfaces, chosen)],
-            [s.occluder_z_depth() for s in surfaces], surfaces[0].stride, refinement,
+            [np.flatnonzero(m) for m in chosen], [s.occluder_z_depth() for s in surfaces], surfaces[0].stride,
+            refinement, aabb_training,
         )
         out = []
         for index, (surface, mask, points) in enumerate(zip(surfaces, chosen, refined)):
