@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from ipens_plugin.formats.instances import read_labelled_cloud
@@ -246,6 +247,13 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     return row.values
 
 
+BLAS_THREADS = 1
+"""The trait math is many small matrix products and factorisations per organ, where a second BLAS thread only waits
+for the first: the bench's plant (40 grains, 6 leaves, 3 stems) took 20.4-27.8 s of CPU and 11.7-16.3 s wall with
+OpenBLAS's 2 threads, 10.8-11.8 s of both with 1 (AMD EPYC, 2 cores, alternating in one process). A trial's
+other plants get the second core."""
+
+
 def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int, str], units: str,
                 voxel_cm: Optional[float] = None, progress: bool = True,
                 notes_by_id: Optional[Dict[int, str]] = None) -> List[Dict[str, object]]:
@@ -262,13 +270,15 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
     order = leaves + [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
     rows: Dict[int, Dict[str, object]] = {}
     noise: Optional[PlantNoise] = None
-    for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr)):
-        if k == len(leaves):
-            noise = plant_noise(list(rows.values()))
-        rows[tid] = compute_traits(points[instance == tid], label[tid], units, tid, voxel_cm, noise)
-        given = (notes_by_id or {}).get(tid)
-        if given:
-            rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
+    with threadpool_limits(limits=BLAS_THREADS):
+        for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress,
+                                     file=sys.stderr)):
+            if k == len(leaves):
+                noise = plant_noise(list(rows.values()))
+            rows[tid] = compute_traits(points[instance == tid], label[tid], units, tid, voxel_cm, noise)
+            given = (notes_by_id or {}).get(tid)
+            if given:
+                rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
     return [rows[tid] for tid in ids]
 
 
