@@ -91,11 +91,11 @@ class SurfacePoints:
     """Per frame, [M, 3] float64."""
     colours: List[np.ndarray]
     """Per frame, [M, 3] uint8 rendered colour."""
+    pixels: List[np.ndarray]
+    """Per frame, [M] int64 flat index of each point's pixel in the stride render (the refinement cache's key)."""
     occluder_z_depth: List[np.ndarray]
     """Per frame, [H / stride, W / stride] rendered z-depth where the render is opaque, inf elsewhere."""
     stride: int
-    pixels: List[np.ndarray] = field(default_factory=list)
-    """Per frame, [M] int64 flat index of each point's pixel in the stride render (the refinement cache's key)."""
 
 
 @dataclass
@@ -130,7 +130,7 @@ def collect_surface_points(
     min_opacity: float = 0.9,
 ) -> SurfacePoints:
     """Render every frame every `stride` pixels; keep opaque points inside `aabb_training` [2, 3] (training frame)."""
-    out = SurfacePoints(points=[], colours=[], occluder_z_depth=[], stride=stride)
+    out = SurfacePoints(points=[], colours=[], pixels=[], occluder_z_depth=[], stride=stride)
     for index in tqdm(range(len(views)), desc="export: rendering frames"):
         surface = views.render(index, stride=stride)
         out.occluder_z_depth.append(surface.occluder_z_depth())

@@ -160,27 +160,26 @@ class FieldViews:
         """
         field_key = self.field_key() if self.field_key is not None else None
         box = self._box(box_training)
-        plans = []
+        cached = []  # per frame: (key, cached pixels, their refined points, which requested pixels they hold)
         for frame, pixels in enumerate(pixels_per_frame):
             key = None
             if field_key is not None:
                 key = refined_key(self._frame_key(frame, stride, box), box_training is not None, refinement)
             cached_pixels, cached_points = self.render_cache.load_refined(field_key, key)
-            at = np.minimum(np.searchsorted(cached_pixels, pixels), max(len(cached_pixels) - 1, 0))
-            hit = (cached_pixels[at] == pixels) if len(cached_pixels) else np.zeros(len(pixels), bool)
+            hit = np.isin(pixels, cached_pixels)
             self.refined_reused += int(hit.sum())
-            plans.append((key, at, hit, cached_pixels, cached_points))
+            cached.append((key, cached_pixels, cached_points, hit))
         photos = DatasetFrameSource(self.frames, cache_size=refinement.neighbour_count + 2)
         fresh = refine_frames(
-            [points[~plan[2]] for points, plan in zip(points_per_frame, plans)], self.frames.c2w,
+            [points[~hit] for points, (_, _, _, hit) in zip(points_per_frame, cached)], self.frames.c2w,
             self.frames.intrinsics, photos.image, occluder_z_depth, stride, refinement,
         )
         out = []
-        for points, pixels, (key, at, hit, cached_pixels, cached_points), new in zip(
-            points_per_frame, pixels_per_frame, plans, fresh
+        for points, pixels, (key, cached_pixels, cached_points, hit), new in zip(
+            points_per_frame, pixels_per_frame, cached, fresh
         ):
             refined = np.empty((len(points), 3))
-            refined[hit] = cached_points[at[hit]]
+            refined[hit] = cached_points[np.searchsorted(cached_pixels, pixels[hit])]
             refined[~hit] = new
             if key is not None and (~hit).any():
                 self.render_cache.save_refined(field_key, key, np.concatenate([cached_pixels, pixels[~hit]]),
