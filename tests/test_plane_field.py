@@ -1,16 +1,18 @@
 """The plane field's CPU shortcuts compute what they replace, values and gradients.
 
 Each reference is an independent path: nerfstudio's own `TriplaneEncoding` and
-`SceneContraction`, and a direct `grid_sample` of the density grid.
+`SceneContraction`, and direct `grid_sample` calls of the planes and the density grid.
 """
 
 from __future__ import annotations
 
+import pytest
 import torch
 import torch.nn.functional as F
 from nerfstudio.field_components.encodings import TriplaneEncoding
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 
+from ipens_plugin.fields import cpu_lookup
 from ipens_plugin.fields.plane_field import LInfContraction, MultiPlaneEncoding, SceneAndObjectEncoding
 
 
@@ -19,10 +21,17 @@ def _points(count: int, scale: float = 1.0, seed: int = 0) -> torch.Tensor:
     return (torch.rand(count, 3, generator=generator) * 2 - 1) * scale
 
 
+def _grid_sample_product(planes: torch.Tensor, positions: torch.Tensor, padding_mode: str) -> torch.Tensor:
+    """[P, C]: the three planes read one by one with grid_sample and multiplied with prod."""
+    coords = torch.stack([positions[:, [0, 1]], positions[:, [0, 2]], positions[:, [1, 2]]])[:, :, None, :]
+    sampled = F.grid_sample(planes, coords, mode="bilinear", padding_mode=padding_mode, align_corners=True)[..., 0]
+    return torch.prod(sampled, dim=0).T
+
+
 def test_plane_encoding_matches_nerfstudio_triplane_per_resolution() -> None:
     encoding = MultiPlaneEncoding((8, 16), channels=6)
-    assert encoding.groups == 2
     positions = _points(500, 0.98)
+    assert cpu_lookup.applies(encoding.planes[0], positions)
     references = []
     for planes in encoding.planes:
         triplane = TriplaneEncoding(resolution=planes.shape[-1], num_components=6, reduce="product")
@@ -31,20 +40,45 @@ def test_plane_encoding_matches_nerfstudio_triplane_per_resolution() -> None:
     torch.testing.assert_close(encoding(positions), torch.cat(references, dim=-1), rtol=1e-5, atol=1e-6)
 
 
-def test_plane_encoding_gradient_matches_ungrouped_lookup() -> None:
-    encoding = MultiPlaneEncoding((8, 16), channels=4)
-    positions = _points(300, 1.3)  # some outside [-1, 1]: border padding
+@pytest.mark.parametrize("padding_mode", ["border", "zeros"])
+def test_plane_encoding_gradient_matches_grid_sample(padding_mode: str) -> None:
+    """Points beyond [-1, 1] read the edge (border, the scene planes) or nothing (zeros, the box planes)."""
+    encoding = MultiPlaneEncoding((8, 17), channels=4, padding_mode=padding_mode)
+    positions = _points(300, 1.3)
     weights = torch.randn(300, encoding.out_dim, generator=torch.Generator().manual_seed(1))
-    (encoding(positions) * weights).sum().backward()
+    features = encoding(positions)
+    (features * weights).sum().backward()
     planes = [p.detach().clone().requires_grad_(True) for p in encoding.planes]
-    coords = torch.stack([positions[:, [0, 1]], positions[:, [0, 2]], positions[:, [1, 2]]])[:, :, None, :]
-    features = []
-    for p in planes:
-        sampled = F.grid_sample(p, coords, mode="bilinear", padding_mode="border", align_corners=True)[..., 0]
-        features.append(torch.prod(sampled, dim=0).T)
-    (torch.cat(features, dim=-1) * weights).sum().backward()
-    for ours, reference in zip(encoding.planes, planes):
-        torch.testing.assert_close(ours.grad, reference.grad, rtol=1e-5, atol=1e-6)
+    reference = torch.cat([_grid_sample_product(p, positions, padding_mode) for p in planes], dim=-1)
+    (reference * weights).sum().backward()
+    torch.testing.assert_close(features, reference.detach(), rtol=1e-5, atol=1e-6)
+    assert (features == 0).any() == (padding_mode == "zeros")
+    for ours, theirs in zip(encoding.planes, planes):
+        torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_positions_that_need_gradients_take_grid_sample() -> None:
+    """With pose refinement the positions need gradients, which the CPU kernel does not give: same features."""
+    encoding = MultiPlaneEncoding((8,), channels=4)
+    positions = _points(200, 0.9).requires_grad_(True)
+    assert not cpu_lookup.applies(encoding.planes[0], positions)
+    features = encoding(positions)
+    features.sum().backward()
+    assert positions.grad is not None and positions.grad.abs().sum() > 0
+    torch.testing.assert_close(features.detach(), encoding(positions.detach()), rtol=1e-5, atol=1e-6)
+
+
+def test_planes_load_from_a_contiguous_checkpoint_and_stay_channels_last() -> None:
+    """Fields trained before the planes were stored channels last load unchanged."""
+    encoding = MultiPlaneEncoding((8,), channels=4)
+    saved = {name: value.contiguous() for name, value in encoding.state_dict().items()}
+    saved["planes.0"] = torch.rand_like(saved["planes.0"])
+    encoding.load_state_dict(saved)
+    assert encoding.planes[0].is_contiguous(memory_format=torch.channels_last)
+    positions = _points(100, 0.9)
+    torch.testing.assert_close(encoding(positions), _grid_sample_product(saved["planes.0"], positions, "border"))
+    contiguous = cpu_lookup.triplane_product(saved["planes.0"], positions, border=True)  # a copy, same values
+    torch.testing.assert_close(contiguous, encoding(positions))
 
 
 def test_linf_contraction_matches_nerfstudio() -> None:
@@ -58,16 +92,30 @@ def test_linf_contraction_matches_nerfstudio() -> None:
     torch.testing.assert_close(positions.grad, reference_positions.grad)
 
 
-def test_density_offset_split_matches_direct_lookup() -> None:
-    box = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+def test_trilinear_matches_grid_sample_on_a_box_grid() -> None:
+    """Depth, height and width differ, so a swapped axis shows; points outside read 0."""
+    grid = torch.randn(1, 1, 5, 7, 9, generator=torch.Generator().manual_seed(2)).requires_grad_(True)
+    positions = _points(400, 1.8)
+    weights = torch.randn(400, 1, generator=torch.Generator().manual_seed(3))
+    ours = cpu_lookup.trilinear(grid, positions)
+    (ours * weights).sum().backward()
+    reference_grid = grid.detach().clone().requires_grad_(True)
+    reference = F.grid_sample(reference_grid, positions.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
+                              align_corners=True).view(-1, 1)
+    (reference * weights).sum().backward()
+    torch.testing.assert_close(ours, reference.detach(), rtol=1e-5, atol=1e-6)
+    assert (ours == 0).any()
+    torch.testing.assert_close(grid.grad, reference_grid.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_density_offset_is_the_box_grid_read_at_box_coordinates() -> None:
+    box = torch.tensor([[0.0, -1.0, 2.0], [2.0, 3.0, 3.0]])
     encoding = SceneAndObjectEncoding((8,), (), channels=2, object_aabb=box, density_grid_resolution=6)
     with torch.no_grad():
-        encoding.density_grid.normal_(generator=torch.Generator().manual_seed(2))
-    in_box = _points(400, 1.1)  # 6^3 voxels <= 16 x 400 points: read as two batch entries
-    weights = torch.randn(400, 1, generator=torch.Generator().manual_seed(3))
-    (encoding._density_offset(in_box) * weights).sum().backward()
-    grid = encoding.density_grid.detach().clone().requires_grad_(True)
-    direct = F.grid_sample(grid, in_box.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True)
-    (direct.view(-1, 1) * weights).sum().backward()
-    torch.testing.assert_close(encoding._density_offset(in_box), direct.view(-1, 1).detach())
-    torch.testing.assert_close(encoding.density_grid.grad, grid.grad, rtol=1e-5, atol=1e-6)
+        encoding.density_grid.normal_(generator=torch.Generator().manual_seed(4))
+    positions = box[0] + (box[1] - box[0]) * (_points(300, 1.1) + 1) / 2
+    _, offset = encoding(positions)
+    in_box = (positions - box[0]) / (box[1] - box[0]) * 2 - 1
+    direct = F.grid_sample(encoding.density_grid.detach(), in_box.view(1, -1, 1, 1, 3), mode="bilinear",
+                           padding_mode="zeros", align_corners=True)
+    torch.testing.assert_close(offset.detach(), direct.view(-1, 1), rtol=1e-5, atol=1e-6)

@@ -27,6 +27,8 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.fields.base_field import Field
 from torch import Tensor, nn
 
+from ipens_plugin.fields import cpu_lookup
+
 _PLANE_AXES = torch.tensor([[0, 1], [0, 2], [1, 2]])
 """Axes of the xy, xz and yz planes."""
 
@@ -49,33 +51,30 @@ class MultiPlaneEncoding(nn.Module):
 
     def __init__(self, resolutions: Sequence[int], channels: int, padding_mode: str = "border") -> None:
         super().__init__()
-        self.planes = nn.ParameterList(
-            [nn.Parameter(torch.empty(3, channels, r, r).uniform_(0.1, 0.5)) for r in resolutions]
-        )
+        self.planes = nn.ParameterList([
+            nn.Parameter(torch.empty(3, channels, r, r).uniform_(0.1, 0.5).contiguous(memory_format=torch.channels_last))
+            for r in resolutions
+        ])
+        """Stored channels last: the CPU kernel reads them without a copy (`cpu_lookup.py`)."""
         self.padding_mode = padding_mode
         self.channels = channels
-        self.groups = max(g for g in (1, 2) if channels % g == 0)
-        """Channel groups read as separate `grid_sample` batch entries (see `forward`)."""
         self.out_dim = channels * len(resolutions)
 
     def forward(self, positions: Tensor) -> Tensor:
         """[P, 3] in [-1, 1] -> [P, channels * len(resolutions)] (outside: border values, or 0 with "zeros").
 
-        Each plane's channels are split into `groups` batch entries of one `grid_sample` (a
-        view, same values): its CPU backward runs one thread per batch entry, and three
-        entries left one of two cores idle a third of the time (33 vs 25 ms forward +
-        backward of 49152 points at 64/128/256, 8 channels, 2 cores of an Intel Xeon).
-        The coordinates are made contiguous: strided ones took grid_sample's slow path.
+        On a CPU, `cpu_lookup.triplane_product` reads the three planes of a resolution in one pass;
+        elsewhere (a GPU, or positions that need gradients) one `grid_sample` over the three does.
         """
+        border = self.padding_mode == "border"
+        if cpu_lookup.applies(self.planes[0], positions):
+            return torch.cat([cpu_lookup.triplane_product(planes, positions, border) for planes in self.planes], dim=-1)
         coords = positions[:, _PLANE_AXES].permute(1, 0, 2).contiguous()[:, :, None, :]
-        coords = coords.repeat_interleave(self.groups, dim=0)
         features = []
         for planes in self.planes:
-            r = planes.shape[-1]
-            grouped = planes.view(3 * self.groups, self.channels // self.groups, r, r)
-            sampled = F.grid_sample(grouped, coords, mode="bilinear", padding_mode=self.padding_mode, align_corners=True)
+            sampled = F.grid_sample(planes, coords, mode="bilinear", padding_mode=self.padding_mode, align_corners=True)
             xy, xz, yz = sampled.view(3, self.channels, -1)
-            features.append((xy * xz * yz).T)  # not prod(dim=0): its backward costs 6x as much on a CPU
+            features.append((xy * xz * yz).T)
         return torch.cat(features, dim=-1)
 
 
@@ -134,20 +133,11 @@ class SceneAndObjectEncoding(nn.Module):
         return features, self._density_offset(in_box)
 
     def _density_offset(self, in_box: Tensor) -> Tensor:
-        """Trilinear log-density offsets [P, 1] of box coordinates [P, 3].
-
-        On a CPU, `grid_sample`'s 3D backward runs one thread per batch entry. Where the grid is
-        small against the points (the proposal's 96^3 grid, 131072 points), reading it as two
-        entries of an expanded view halves the scatter per thread for one extra grid-sized
-        gradient: 18 vs 11 ms forward + backward on 2 cores of an Intel Xeon. For ipens-lite's
-        192^3 grid and 49152 points that extra gradient costs more than it saves (16 vs 21 ms).
-        """
-        grid = self.density_grid
-        points = len(in_box)
-        entries = 2 if in_box.device.type == "cpu" and points % 2 == 0 and grid.numel() <= 16 * points else 1
-        grid = grid.expand(entries, *grid.shape[1:])
+        """Trilinear log-density offsets [P, 1] of box coordinates [P, 3] (0 outside the box)."""
+        if cpu_lookup.applies(self.density_grid, in_box):
+            return cpu_lookup.trilinear(self.density_grid, in_box)
         offset = F.grid_sample(
-            grid, in_box.view(entries, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
+            self.density_grid, in_box.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
         )
         return offset.view(-1, 1)
 
