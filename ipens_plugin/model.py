@@ -31,6 +31,7 @@ from torch import Tensor
 from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.box_sampling import BoxExploringProposalSampler
+from ipens_plugin.fields.distortion_loss import distortion_loss
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
 from ipens_plugin.formats.palette import instance_colours
 from ipens_plugin.lifting.grid import MaskGrid
@@ -182,6 +183,15 @@ class IPENSModel(NerfactoModel):
             outputs["box_depth"] = depth[:, None]
             outputs["box_accumulation"] = opacity[:, None]
         return outputs
+
+    def get_metrics_dict(self, outputs: Dict[str, Any], batch: Dict[str, Any]) -> Dict[str, Any]:
+        """nerfacto's metrics, its distortion loss computed with prefix sums (same value, `distortion_loss.py`)."""
+        original = nerfacto_module.distortion_loss
+        nerfacto_module.distortion_loss = distortion_loss
+        try:
+            return super().get_metrics_dict(outputs, batch)
+        finally:
+            nerfacto_module.distortion_loss = original
 
     def get_loss_dict(self, outputs: Dict[str, Any], batch: Dict[str, Any], metrics_dict: Optional[Dict] = None):
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
