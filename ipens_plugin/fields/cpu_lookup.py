@@ -5,14 +5,15 @@ of an ipens-lite step: it reads planes channel by channel (NCHW, one cache line 
 corner), its backward scatters one channel at a time on one thread per batch entry, and the
 product of the three planes is three more passes and their backward. Here one loop per point
 reads all channels of a corner at once from channels-last planes, multiplies the three planes
-in place and keeps what the backward needs; the backward scatters each (plane, half of the
-channels) on its own thread, so two threads never write the same value. Measured on 2 cores
-(AMD EPYC), forward + backward of 65 536 ray-ordered points, 8 channels: 256^2 planes
-33.6 -> 14.4 ms, 64^2 21.8 -> 3.6 ms, 128^2 in-box planes (zeros outside) 23.2 -> 6.0 ms.
+in place and keeps what the backward needs; the backward scatters each plane on its own
+thread, so no two threads write the same texel. Measured on 2 cores (AMD EPYC), forward +
+backward of 65 536 ray-ordered points, 8 channels: 256^2 planes 33.6 -> 14.4 ms, 64^2
+21.8 -> 3.6 ms, 128^2 in-box planes (zeros outside) 23.2 -> 6.0 ms; a whole ipens-lite
+step, docs/cpu.md.
 
 numba compiles the kernels on first use and caches them beside this module (a few seconds,
 once per installation). Values match `grid_sample(align_corners=True)` to float rounding
-(tests/test_cpu_lookup.py). Gradients flow to the planes and the grid, not to the positions:
+(tests/test_plane_field.py). Gradients flow to the planes and the grid, not to the positions:
 `PlaneField` uses these only where positions need none (no pose refinement).
 """
 

@@ -1,11 +1,11 @@
-"""A radiance field built for CPUs: multi-resolution feature planes read with `grid_sample`.
+"""A radiance field built for CPUs: multi-resolution feature planes and a density grid over the plant's box.
 
 On a CPU, nerfacto's torch hash grid spends its time in dozens of small element-wise
 kernels per level (hashing, corner products, scatter-add of gradients). Three axis-aligned
 feature planes per resolution (K-Planes style, product of the three, concatenated over
-resolutions) are read and differentiated by one fused bilinear `grid_sample` kernel per
-resolution, with a few hundred thousand parameters instead of millions, so a training
-step costs a fraction as much. Positions go through nerfacto's L-inf scene contraction,
+resolutions) are read and differentiated by one kernel per resolution (`cpu_lookup.py` on a
+CPU, `grid_sample` elsewhere), with a few hundred thousand parameters instead of millions,
+so a training step costs a fraction as much. Positions go through nerfacto's L-inf scene contraction,
 so booth walls outside the camera orbit are represented too.
 
 `PlaneField` is a drop-in nerfstudio Field for nerfacto's main field and
@@ -38,7 +38,7 @@ class MultiPlaneEncoding(nn.Module):
 
     nerfstudio's `TriplaneEncoding(reduce="product")` is one resolution of the same lookup (one
     `grid_sample` over the three planes; given the same planes its features are identical, and
-    three of them ran as fast as this: 0.45 vs 0.47 s best of 15 forward + backward passes of
+    three of them ran as fast as this module's `grid_sample` path: 0.45 vs 0.47 s best of 15 forward + backward passes of
     131072 points at resolutions 64/128/256, 8 channels, 2 busy cores of an Intel Xeon). It is
     not used because it initialises the planes with 0.1 * N(0, 1), so the product starts near
     zero (mean |feature| 1.5e-4) with random signs and each plane's gradient is scaled by the
@@ -99,7 +99,7 @@ class SceneAndObjectEncoding(nn.Module):
 
     The planes' product cannot give every thin leaf its own density without ghosts where
     their projections overlap; a voxel grid of log-density over the object box can, and is
-    one fused trilinear `grid_sample` (DVGO's explicit density). It starts at 0, so it only
+    one trilinear lookup (DVGO's explicit density). It starts at 0, so it only
     adds what the planes cannot express.
     """
 
