@@ -6,6 +6,10 @@ Each reference is an independent path: nerfstudio's own `TriplaneEncoding` and
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import threading
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -119,3 +123,41 @@ def test_density_offset_is_the_box_grid_read_at_box_coordinates() -> None:
     direct = F.grid_sample(encoding.density_grid.detach(), in_box.view(1, -1, 1, 1, 3), mode="bilinear",
                            padding_mode="zeros", align_corners=True)
     torch.testing.assert_close(offset.detach(), direct.view(-1, 1), rtol=1e-5, atol=1e-6)
+
+
+def test_kernels_serve_two_threads_at_once() -> None:
+    """nerfstudio's viewer renders from its own thread while the trainer steps: both get their own results."""
+    encoding = MultiPlaneEncoding((16, 32), channels=8)
+    positions = [_points(20000, 1.1, seed=s) for s in (5, 6)]
+    expected = [encoding(p).detach() for p in positions]
+    results: dict = {}
+
+    def run(index: int) -> None:
+        results[index] = [encoding(positions[index]).detach() for _ in range(10)]
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in (0, 1)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for index in (0, 1):
+        assert len(results[index]) == 10
+        for features in results[index]:
+            torch.testing.assert_close(features, expected[index])
+
+
+def test_first_kernel_launch_warns_nothing() -> None:
+    """A fresh process's first launch picks numba's threading layer without a warning: open3d and pymeshlab
+    load a TBB older than numba accepts, and numba, trying TBB first, warned."""
+    script = (
+        "import open3d, warnings, numba, torch\n"
+        "warnings.filterwarnings('error', category=numba.NumbaWarning)\n"
+        "from ipens_plugin.fields import cpu_lookup\n"
+        "planes = torch.rand(3, 4, 8, 8, requires_grad=True)\n"
+        "cpu_lookup.triplane_product(planes, torch.rand(100, 3) * 2 - 1, border=True).sum().backward()\n"
+        "print(numba.threading_layer())\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() in {"omp", "workqueue"}
+    assert "NumbaWarning" not in done.stderr

@@ -19,6 +19,7 @@ once per installation). Values match `grid_sample(align_corners=True)` to float 
 
 from __future__ import annotations
 
+import threading
 from typing import Tuple
 
 import numba
@@ -26,6 +27,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+"""OpenMP first: tried first, the TBB that other packages install here is older than numba accepts, and numba
+warns about it in every process."""
+_LAUNCH = threading.Lock()
+"""One kernel launch at a time: nerfstudio's viewer renders from its own thread while training runs, and
+numba's workqueue layer (where no libgomp is found) cannot run two launches at once."""
 _FASTMATH = True
 """Fused multiply-adds and reordering, but NaN and infinity semantics kept."""
 
@@ -159,8 +166,9 @@ def _trilinear_backward(grad_out, corners, weights, grad_grid):  # pragma: no co
             grad_grid[corners[i, k]] += weights[i, k] * grad_out[i]
 
 
-def _use_torch_threads() -> None:
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+def _threads() -> int:
+    """As many kernel threads as torch uses."""
+    return max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
 
 
 def _channels_last(planes: Tensor) -> np.ndarray:
@@ -178,9 +186,10 @@ class _TriplaneProduct(torch.autograd.Function):
         reads = torch.empty(points, 3, channels)
         corners = torch.empty(points, 3, 4, dtype=torch.int32)
         weights = torch.empty(points, 3, 4)
-        _use_torch_threads()
-        _triplane_forward(coords.detach().numpy(), _channels_last(planes), resolution, border,
-                          out.numpy(), reads.numpy(), corners.numpy(), weights.numpy())
+        with _LAUNCH:
+            numba.set_num_threads(_threads())
+            _triplane_forward(coords.detach().numpy(), _channels_last(planes), resolution, border,
+                              out.numpy(), reads.numpy(), corners.numpy(), weights.numpy())
         ctx.save_for_backward(reads, corners, weights)
         ctx.plane_shape = planes.shape
         return out
@@ -190,9 +199,10 @@ class _TriplaneProduct(torch.autograd.Function):
         reads, corners, weights = ctx.saved_tensors
         three, channels, height, width = ctx.plane_shape
         grad_table = torch.zeros(three, height, width, channels)
-        _use_torch_threads()
-        _triplane_backward(grad_out.contiguous().numpy(), reads.numpy(), corners.numpy(), weights.numpy(),
-                           grad_table.view(three, height * width, channels).numpy())
+        with _LAUNCH:
+            numba.set_num_threads(_threads())
+            _triplane_backward(grad_out.contiguous().numpy(), reads.numpy(), corners.numpy(), weights.numpy(),
+                               grad_table.view(three, height * width, channels).numpy())
         return grad_table.permute(0, 3, 1, 2), None, None
 
 
@@ -203,9 +213,10 @@ class _Trilinear(torch.autograd.Function):
         out = torch.empty(points)
         corners = torch.empty(points, 8, dtype=torch.int32)
         weights = torch.empty(points, 8)
-        _use_torch_threads()
-        _trilinear_forward(coords.detach().numpy(), grid.detach().contiguous()[0, 0].numpy(), out.numpy(),
-                           corners.numpy(), weights.numpy())
+        with _LAUNCH:
+            numba.set_num_threads(_threads())
+            _trilinear_forward(coords.detach().numpy(), grid.detach().contiguous()[0, 0].numpy(), out.numpy(),
+                               corners.numpy(), weights.numpy())
         ctx.save_for_backward(corners, weights)
         ctx.grid_shape = grid.shape
         return out[:, None]
