@@ -38,10 +38,18 @@ _FASTMATH = True
 
 
 @numba.njit(inline="always")
+def _inside(index: int, resolution: int):
+    """(index, 1) for a texel in [0, resolution), else (0, 0): texel 0 read with weight 0."""
+    if 0 <= index < resolution:
+        return index, np.float32(1.0)
+    return 0, np.float32(0.0)
+
+
+@numba.njit(inline="always")
 def _bilinear_corners(u: float, v: float, resolution: int, border: bool):
     """Flat indices and weights of the four texels around (u, v) in [-1, 1] (align_corners=True).
 
-    border: coordinates clamp to the edge texels; otherwise texels outside weigh 0 (index 0)."""
+    border: coordinates clamp to the edge texels; otherwise texels outside weigh 0."""
     last = np.float32(resolution - 1)
     x = (u + np.float32(1.0)) * np.float32(0.5) * last
     y = (v + np.float32(1.0)) * np.float32(0.5) * last
@@ -52,28 +60,15 @@ def _bilinear_corners(u: float, v: float, resolution: int, border: bool):
     fy = np.floor(y)
     wx = x - fx
     wy = y - fy
-    x0 = int(fx)
-    y0 = int(fy)
-    x1 = x0 + 1
-    y1 = y0 + 1
-    w00 = (np.float32(1.0) - wx) * (np.float32(1.0) - wy)
-    w01 = wx * (np.float32(1.0) - wy)
-    w10 = (np.float32(1.0) - wx) * wy
-    w11 = wx * wy
-    if x0 < 0 or x0 >= resolution:
-        w00 = w10 = np.float32(0.0)
-        x0 = 0
-    if x1 < 0 or x1 >= resolution:
-        w01 = w11 = np.float32(0.0)
-        x1 = 0
-    if y0 < 0 or y0 >= resolution:
-        w00 = w01 = np.float32(0.0)
-        y0 = 0
-    if y1 < 0 or y1 >= resolution:
-        w10 = w11 = np.float32(0.0)
-        y1 = 0
+    x0, in_x0 = _inside(int(fx), resolution)
+    x1, in_x1 = _inside(int(fx) + 1, resolution)
+    y0, in_y0 = _inside(int(fy), resolution)
+    y1, in_y1 = _inside(int(fy) + 1, resolution)
     return (y0 * resolution + x0, y0 * resolution + x1, y1 * resolution + x0, y1 * resolution + x1,
-            w00, w01, w10, w11)
+            (np.float32(1.0) - wx) * (np.float32(1.0) - wy) * in_x0 * in_y0,
+            wx * (np.float32(1.0) - wy) * in_x1 * in_y0,
+            (np.float32(1.0) - wx) * wy * in_x0 * in_y1,
+            wx * wy * in_x1 * in_y1)
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)

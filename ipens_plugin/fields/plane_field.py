@@ -38,9 +38,9 @@ class MultiPlaneEncoding(nn.Module):
 
     nerfstudio's `TriplaneEncoding(reduce="product")` is one resolution of the same lookup (one
     `grid_sample` over the three planes; given the same planes its features are identical, and
-    three of them ran as fast as this module's `grid_sample` path: 0.45 vs 0.47 s best of 15 forward + backward passes of
-    131072 points at resolutions 64/128/256, 8 channels, 2 busy cores of an Intel Xeon). It is
-    not used because it initialises the planes with 0.1 * N(0, 1), so the product starts near
+    three of them ran as fast as this module's `grid_sample` path: 0.45 vs 0.47 s best of 15
+    forward + backward passes of 131072 points at resolutions 64/128/256, 8 channels, 2 busy
+    cores of an Intel Xeon). It is not used because it initialises the planes with 0.1 * N(0, 1), so the product starts near
     zero (mean |feature| 1.5e-4) with random signs and each plane's gradient is scaled by the
     other two, where these planes start uniform in [0.1, 0.5] (products in [0.001, 0.125], as
     K-Planes initialises products); because it renames the parameters (`plane_coef` for
@@ -52,7 +52,7 @@ class MultiPlaneEncoding(nn.Module):
     def __init__(self, resolutions: Sequence[int], channels: int, padding_mode: str = "border") -> None:
         super().__init__()
         self.planes = nn.ParameterList([
-            nn.Parameter(torch.empty(3, channels, r, r).uniform_(0.1, 0.5).contiguous(memory_format=torch.channels_last))
+            nn.Parameter(torch.empty(3, channels, r, r).uniform_(0.1, 0.5).to(memory_format=torch.channels_last))
             for r in resolutions
         ])
         """Stored channels last: the CPU kernel reads them without a copy (`cpu_lookup.py`)."""
