@@ -5,8 +5,8 @@ kernels per level (hashing, corner products, scatter-add of gradients). Three ax
 feature planes per resolution (K-Planes style, product of the three, concatenated over
 resolutions) are read and differentiated by one kernel per resolution (`cpu_lookup.py` on a
 CPU, `grid_sample` elsewhere), with a few hundred thousand parameters instead of millions,
-so a training step costs a fraction as much. Positions go through nerfacto's L-inf scene contraction,
-so booth walls outside the camera orbit are represented too.
+so a training step costs a fraction as much. Positions go through nerfacto's L-inf scene
+contraction, so booth walls outside the camera orbit are represented too.
 
 `PlaneField` is a drop-in nerfstudio Field for nerfacto's main field and
 `PlaneDensityField` one for its proposal network: the model, the sampler, the losses
@@ -40,10 +40,10 @@ class MultiPlaneEncoding(nn.Module):
     `grid_sample` over the three planes; given the same planes its features are identical, and
     three of them ran as fast as this module's `grid_sample` path: 0.45 vs 0.47 s best of 15
     forward + backward passes of 131072 points at resolutions 64/128/256, 8 channels, 2 busy
-    cores of an Intel Xeon). It is not used because it initialises the planes with 0.1 * N(0, 1), so the product starts near
-    zero (mean |feature| 1.5e-4) with random signs and each plane's gradient is scaled by the
-    other two, where these planes start uniform in [0.1, 0.5] (products in [0.001, 0.125], as
-    K-Planes initialises products); because it renames the parameters (`plane_coef` for
+    cores of an Intel Xeon). It is not used because it initialises the planes with
+    0.1 * N(0, 1), so the product starts near zero (mean |feature| 1.5e-4) with random signs
+    and each plane's gradient is scaled by the other two, where these planes start uniform in
+    [0.1, 0.5] (products in [0.001, 0.125], as K-Planes initialises products); because it renames the parameters (`plane_coef` for
     `planes.N`), so fields trained so far would no longer load; and because several resolutions
     would still need this wrapper. Its padding is fixed to zeros, which would not matter here
     (contracted positions stay inside the scene planes).
