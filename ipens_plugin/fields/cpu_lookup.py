@@ -19,9 +19,8 @@ once per installation). Values match `grid_sample(align_corners=True)` to float 
 
 from __future__ import annotations
 
-import contextlib
 import threading
-from typing import Iterator, Tuple
+from typing import Tuple
 
 import numba
 import numpy as np
@@ -34,8 +33,9 @@ warns about it in every process."""
 _LAUNCH = threading.Lock()
 """One kernel launch at a time: nerfstudio's viewer renders from its own thread while training runs, and
 numba's workqueue layer (where no libgomp is found) cannot run two launches at once."""
-_FASTMATH = {"contract", "reassoc", "nsz", "arcp"}
-"""Fused multiply-adds and reordering, but NaN and infinity semantics kept (no "nnan", "ninf")."""
+_FASTMATH = True
+"""All of LLVM's fast-math flags, "nnan" and "ninf" included: the positions are finite. (The narrower set without
+those two changed the rounding enough that a 300-step test field came out differently; it was not faster.)"""
 
 
 @numba.njit(inline="always")
@@ -131,17 +131,23 @@ def _trilinear_forward(coords, grid, out, corners, weights):  # pragma: no cover
         fx = np.floor(x)
         fy = np.floor(y)
         fz = np.floor(z)
+        x0 = int(fx)
+        y0 = int(fy)
+        z0 = int(fz)
         total = np.float32(0.0)
         for k in range(8):
             dx = k & 1
             dy = (k >> 1) & 1
             dz = k >> 2
-            xi, in_x = _inside(int(fx) + dx, width)
-            yi, in_y = _inside(int(fy) + dy, height)
-            zi, in_z = _inside(int(fz) + dz, depth)
+            xi = x0 + dx
+            yi = y0 + dy
+            zi = z0 + dz
             w = ((x - fx) if dx else (np.float32(1.0) - (x - fx))) \
                 * ((y - fy) if dy else (np.float32(1.0) - (y - fy))) \
-                * ((z - fz) if dz else (np.float32(1.0) - (z - fz))) * in_x * in_y * in_z
+                * ((z - fz) if dz else (np.float32(1.0) - (z - fz)))
+            if xi < 0 or xi >= width or yi < 0 or yi >= height or zi < 0 or zi >= depth:
+                w = np.float32(0.0)
+                xi = yi = zi = 0
             corners[i, k] = (zi * height + yi) * width + xi
             weights[i, k] = w
             total += w * grid[zi, yi, xi]
@@ -156,12 +162,9 @@ def _trilinear_backward(grad_out, corners, weights, grad_grid):  # pragma: no co
             grad_grid[corners[i, k]] += weights[i, k] * grad_out[i]
 
 
-@contextlib.contextmanager
-def _launch() -> Iterator[None]:
-    """Holds `_LAUNCH` and gives the kernel as many threads as torch uses."""
-    with _LAUNCH:
-        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
-        yield
+def _threads() -> int:
+    """As many kernel threads as torch uses."""
+    return max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
 
 
 def _channels_last(planes: Tensor) -> np.ndarray:
@@ -179,7 +182,8 @@ class _TriplaneProduct(torch.autograd.Function):
         reads = torch.empty(points, 3, channels)
         corners = torch.empty(points, 3, 4, dtype=torch.int32)
         weights = torch.empty(points, 3, 4)
-        with _launch():
+        with _LAUNCH:
+            numba.set_num_threads(_threads())
             _triplane_forward(coords.detach().numpy(), _channels_last(planes), resolution, border,
                               out.numpy(), reads.numpy(), corners.numpy(), weights.numpy())
         ctx.save_for_backward(reads, corners, weights)
@@ -191,7 +195,8 @@ class _TriplaneProduct(torch.autograd.Function):
         reads, corners, weights = ctx.saved_tensors
         three, channels, height, width = ctx.plane_shape
         grad_table = torch.zeros(three, height, width, channels)
-        with _launch():
+        with _LAUNCH:
+            numba.set_num_threads(_threads())
             _triplane_backward(grad_out.contiguous().numpy(), reads.numpy(), corners.numpy(), weights.numpy(),
                                grad_table.view(three, height * width, channels).numpy())
         return grad_table.permute(0, 3, 1, 2), None, None
@@ -204,7 +209,8 @@ class _Trilinear(torch.autograd.Function):
         out = torch.empty(points)
         corners = torch.empty(points, 8, dtype=torch.int32)
         weights = torch.empty(points, 8)
-        with _launch():
+        with _LAUNCH:
+            numba.set_num_threads(_threads())
             _trilinear_forward(coords.detach().numpy(), grid.detach().contiguous()[0, 0].numpy(), out.numpy(),
                                corners.numpy(), weights.numpy())
         ctx.save_for_backward(corners, weights)
