@@ -11,7 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ipens_plugin.evaluation.metrics import class_scores, instance_scores, point_set_scores, trait_errors
+from ipens_plugin.evaluation.metrics import (
+    class_scores,
+    instance_scores,
+    point_set_scores,
+    trait_errors,
+    transfer_labels,
+)
 from ipens_plugin.formats.instances import write_instances, write_ply_vertices
 
 
@@ -54,6 +60,22 @@ def test_nearest_neighbour_tolerance_and_missed_instance() -> None:
     assert s[1]["precision"] == pytest.approx(2 / 3)  # the far point matches nothing
     assert s[1]["recall"] == pytest.approx(2 / 3)  # truth point at x=2 has no predicted point near
     assert s[2]["recall"] == 0.0 and s[2]["f1"] == 0.0
+
+
+def test_label_transfer_is_the_nearest_true_point_within_tol_by_brute_force() -> None:
+    """Far predicted points (the pot, the soil) get 0, near ones their nearest true point's id; one lies
+    exactly at `tol` and counts as within it."""
+    rng = np.random.default_rng(3)
+    true_points = np.concatenate([rng.uniform(0, 1, (400, 3)), [[20.0, 20.0, 20.0]]])
+    true_instance = np.concatenate([rng.integers(1, 6, 400), [9]])
+    pred_points = np.concatenate([true_points[:50] + rng.normal(0, 0.02, (50, 3)), rng.uniform(3, 9, (50, 3)),
+                                  [[20.25, 20.0, 20.0]]])
+    tol = 0.25
+    d = np.linalg.norm(pred_points[:, None] - true_points[None], axis=-1)
+    expected = np.where(d.min(1) <= tol, true_instance[d.argmin(1)], 0)
+    got = transfer_labels(pred_points, true_points, true_instance, tol)
+    np.testing.assert_array_equal(got, expected)
+    assert got[-1] == 9 and (got[50:100] == 0).all() and (got[:50] > 0).all()
 
 
 def test_trait_errors_known_values() -> None:

@@ -20,12 +20,18 @@ from scipy.spatial import cKDTree
 
 def transfer_labels(pred_points: np.ndarray, true_points: np.ndarray, true_instance: np.ndarray,
                     tol: float) -> np.ndarray:
-    """The true instance at each predicted point: that of its nearest true point within `tol`, else 0."""
+    """The true instance at each predicted point: that of its nearest true point within `tol`, else 0.
+
+    The search stops at `tol`: an unbounded nearest-neighbour query from the pot and soil points of an
+    export to a plant's surface took 10 s of the demo's 0.2 s (the tree cannot prune far queries)."""
+    out = np.zeros(len(pred_points), dtype=np.int64)
     if len(true_points) == 0 or len(pred_points) == 0:
-        return np.zeros(len(pred_points), dtype=np.int64)
-    d, j = cKDTree(np.asarray(true_points, np.float64)).query(np.asarray(pred_points, np.float64), k=1)
-    out = np.asarray(true_instance, np.int64)[j]
-    out[d > tol] = 0
+        return out
+    d, j = cKDTree(np.asarray(true_points, np.float64)).query(
+        np.asarray(pred_points, np.float64), k=1, distance_upper_bound=np.nextafter(tol, np.inf)
+    )
+    hit = np.isfinite(d)
+    out[hit] = np.asarray(true_instance, np.int64)[j[hit]]
     return out
 
 
