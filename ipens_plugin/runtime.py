@@ -11,6 +11,12 @@
   steps of 0.13 s took 2.8-3.2 s beside one other busy process, and a depth-refinement frame
   0.6 s took 27 s (Intel Xeon, 2 cores). With the short spin the step took 0.33 s there and
   0.15 s on the quiet machine (a passive wait: 0.22 and 0.18 s).
+- glibc's malloc keeps freed memory instead of handing it back to the kernel (blocks up to
+  32 MiB from the heap, up to 1 GiB of free heap kept), unless the user set malloc's own
+  tunables. By default it returns large blocks and trims the heap, and a training step's
+  fresh tensors (the lookups' buffers, the 192^3 grid's gradient) are then mapped in again,
+  page by page: 2.2 M page faults in 350 ipens-lite steps, 7.3 s of system time, against
+  0.31 M and 2.9 s kept (user time the same; AMD EPYC, 2 cores); the heap stays ~130 MB larger.
 
 `ns-train` imports nerfstudio and torch before it loads this plugin, too late for both, so
 `scripts/setup_env.sh` installs `ipens_runtime.pth` into the environment: Python's site module
@@ -20,6 +26,7 @@ sets the spin in its workers' environment, which may have been installed another
 
 from __future__ import annotations
 
+import ctypes
 import os
 import sys
 import warnings
@@ -33,11 +40,31 @@ THIRD_PARTY_DEPRECATIONS = (
 )
 """(category, message regex, module regex) of the warnings dropped."""
 OPENMP_SPIN_COUNT = "10000"
+MALLOC_MMAP_THRESHOLD_BYTES = 32 << 20
+"""Blocks up to this size come from the heap (glibc's largest allowed threshold)."""
+MALLOC_TRIM_THRESHOLD_BYTES = 1 << 30
+"""Free memory at the top of the heap is kept up to this much."""
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+"""mallopt's parameter numbers (malloc.h)."""
+
+
+def keep_freed_memory() -> bool:
+    """Set glibc malloc's thresholds above; False where there is no glibc or the user tuned malloc already."""
+    tuned = any(name.startswith("MALLOC_") and name.endswith("_") for name in os.environ)
+    if tuned or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "") or not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # musl and other C libraries
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD_BYTES)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD_BYTES))
 
 
 def apply() -> None:
-    """Silence the third-party deprecations above and shorten OpenMP's spin."""
+    """Silence the third-party deprecations above, shorten OpenMP's spin, keep freed memory."""
     for category, message, module in THIRD_PARTY_DEPRECATIONS:
         warnings.filterwarnings("ignore", message=message, category=category, module=module)
     if "torch" not in sys.modules:
         os.environ.setdefault("GOMP_SPINCOUNT", OPENMP_SPIN_COUNT)
+    keep_freed_memory()

@@ -31,3 +31,41 @@ def test_every_python_of_the_environment_gets_the_short_openmp_spin_and_keeps_ot
     assert "an IPENS notice" in started.stderr
     # only torch's and nerfstudio's own modules are silenced: the same text raised from a script still shows
     assert "is deprecated elsewhere" in started.stderr
+
+
+_FAULTS_PROBE = """
+import resource
+def faults_of_rounds(rounds=10):
+    blocks = [bytearray(6 << 20) for _ in range(6)]  # warm-up: the heap grows once
+    del blocks
+    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(rounds):
+        blocks = [bytearray(6 << 20) for _ in range(6)]
+        del blocks
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
+print(faults_of_rounds())
+"""
+
+
+def test_every_python_of_the_environment_keeps_freed_memory_instead_of_mapping_it_again():
+    """Six 6 MiB blocks allocated and freed ten times: glibc's default trims the heap each round and maps the
+    pages in again (~9 000 faults a round); with the start-up setting the freed heap is reused."""
+    def faults(*flags: str) -> int:
+        run = subprocess.run([str(BIN / "python"), *flags, "-c", _FAULTS_PROBE], capture_output=True, text=True,
+                             env=_bare_environment(), timeout=120)
+        assert run.returncode == 0, run.stderr
+        return int(run.stdout)
+
+    kept, bare = faults(), faults("-S")  # -S: no site module, so no ipens_runtime.pth
+    assert bare > 10 * 9_000 * 0.5, bare
+    assert kept < bare / 20, (kept, bare)
+
+
+def test_malloc_tuned_by_the_user_is_left_alone(monkeypatch):
+    from ipens_plugin.runtime import keep_freed_memory
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    assert not keep_freed_memory()
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=65536")
+    assert not keep_freed_memory()
