@@ -61,6 +61,19 @@ def test_plane_encoding_gradient_matches_grid_sample(padding_mode: str) -> None:
         torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("padding_mode", ["border", "zeros"])
+def test_renders_read_the_planes_without_keeping_a_backward_and_get_the_same_features(padding_mode: str) -> None:
+    """Under no_grad (renders, lifting) the values-only kernel runs: grid_sample's features, no graph."""
+    encoding = MultiPlaneEncoding((8, 17, 32), channels=4, padding_mode=padding_mode)
+    positions = _points(700, 1.2, seed=4)
+    with torch.no_grad():
+        features = encoding(positions)
+        reference = torch.cat([_grid_sample_product(p, positions, padding_mode) for p in encoding.planes], dim=-1)
+    assert not features.requires_grad and features.grad_fn is None
+    torch.testing.assert_close(features, reference, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(features, encoding(positions).detach(), rtol=1e-6, atol=1e-7)  # the training kernel
+
+
 def test_positions_that_need_gradients_take_grid_sample() -> None:
     """With pose refinement the positions need gradients, which the CPU kernel does not give: same features."""
     encoding = MultiPlaneEncoding((8,), channels=4)

@@ -72,14 +72,22 @@ def _bilinear_corners(u: float, v: float, resolution: int, border: bool):
             wx * wy * in_x1 * in_y1)
 
 
+@numba.njit(inline="always")
+def _bilinear_read(table, plane: int, channel: int, i00: int, i01: int, i10: int, i11: int,
+                   w00: float, w01: float, w10: float, w11: float):
+    """Channel `channel` of plane `plane` of a [3, R*R, C] table, bilinear from four texels and their weights."""
+    return (w00 * table[plane, i00, channel] + w01 * table[plane, i01, channel]
+            + w10 * table[plane, i10, channel] + w11 * table[plane, i11, channel])
+
+
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _triplane_forward(coords, table, resolution, border, out, reads, corners, weights):  # pragma: no cover - numba
     """out[i] = xy * xz * yz plane reads of point i; reads, corners, weights kept for the backward.
 
     coords [P, 3]; table [3, R*R, C] channels last; out [P, C]; reads [P, 3, C]; corners,
     weights [P, 3, 4]. Plane p reads axes (0, 1), (0, 2), (1, 2): the first indexes columns.
-    Renders need no backward, but a variant that skipped the stores was slower (the product
-    then updates `out` in place three times)."""
+    (`_triplane_values` without the stores is the faster kernel where no backward follows; with
+    the stores added to it, it was twice as slow as this one.)"""
     channels = table.shape[2]
     for i in numba.prange(coords.shape[0]):
         for p in range(3):
@@ -95,10 +103,27 @@ def _triplane_forward(coords, table, resolution, border, out, reads, corners, we
             weights[i, p, 2] = w10
             weights[i, p, 3] = w11
             for c in range(channels):
-                reads[i, p, c] = (w00 * table[p, i00, c] + w01 * table[p, i01, c]
-                                  + w10 * table[p, i10, c] + w11 * table[p, i11, c])
+                reads[i, p, c] = _bilinear_read(table, p, c, i00, i01, i10, i11, w00, w01, w10, w11)
         for c in range(channels):
             out[i, c] = reads[i, 0, c] * reads[i, 1, c] * reads[i, 2, c]
+
+
+@numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _triplane_values(coords, table, resolution, border, out):  # pragma: no cover - numba
+    """out[i] = xy * xz * yz plane reads of point i, nothing kept: renders and lifting, where no backward follows.
+
+    The three planes' corners stay in registers and each channel's product is written once: 1.0-1.4x
+    faster than `_triplane_forward` (ray-ordered points, 2 cores of an AMD EPYC: 524 288 points on
+    64^2 planes of 4 channels 21.2 -> 14.8 ms, 65 536 on 128^2 of 8 channels 2.7 -> 2.1 ms)."""
+    channels = table.shape[2]
+    for i in numba.prange(coords.shape[0]):
+        a00, a01, a10, a11, aw00, aw01, aw10, aw11 = _bilinear_corners(coords[i, 0], coords[i, 1], resolution, border)
+        b00, b01, b10, b11, bw00, bw01, bw10, bw11 = _bilinear_corners(coords[i, 0], coords[i, 2], resolution, border)
+        c00, c01, c10, c11, cw00, cw01, cw10, cw11 = _bilinear_corners(coords[i, 1], coords[i, 2], resolution, border)
+        for c in range(channels):
+            out[i, c] = (_bilinear_read(table, 0, c, a00, a01, a10, a11, aw00, aw01, aw10, aw11)
+                         * _bilinear_read(table, 1, c, b00, b01, b10, b11, bw00, bw01, bw10, bw11)
+                         * _bilinear_read(table, 2, c, c00, c01, c10, c11, cw00, cw01, cw10, cw11))
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
@@ -235,8 +260,16 @@ def applies(planes_or_grid: Tensor, coords: Tensor) -> bool:
 def triplane_product(planes: Tensor, coords: Tensor, border: bool) -> Tensor:
     """[3, C, R, R] planes (xy, xz, yz), [P, 3] coords in [-1, 1] -> [P, C] product of the three bilinear reads.
 
-    Outside [-1, 1]: border=True reads the edge texels, False reads 0 (grid_sample's padding modes)."""
-    return _TriplaneProduct.apply(planes, coords.contiguous(), border)
+    Outside [-1, 1]: border=True reads the edge texels, False reads 0 (grid_sample's padding modes).
+    Where no gradient is wanted (renders, lifting) the kernel keeps nothing for a backward."""
+    coords = coords.contiguous()
+    if torch.is_grad_enabled() and planes.requires_grad:
+        return _TriplaneProduct.apply(planes, coords, border)
+    out = torch.empty(len(coords), planes.shape[1])
+    with _LAUNCH:
+        numba.set_num_threads(_threads())
+        _triplane_values(coords.numpy(), _channels_last(planes), planes.shape[-1], border, out.numpy())
+    return out
 
 
 def trilinear(grid: Tensor, coords: Tensor) -> Tensor:
