@@ -11,7 +11,8 @@ import pytest
 from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.formats.traits_csv import read_traits_csv
 from ipens_plugin.traits.leaf import midrib_chart, robust_section_widths, side_extent
-from ipens_plugin.traits.leaf_surface import leaf_surface, smooth_sheet
+from ipens_plugin.traits import leaf_surface as surface
+from ipens_plugin.traits.leaf_surface import leaf_surface, slab_estimates, smooth_sheet
 from ipens_plugin.traits.length import centerline
 from ipens_plugin.traits.preprocess import mean_spacing
 from ipens_plugin.traits.shape import estimate_noise
@@ -67,6 +68,40 @@ def test_interior_hole_does_not_widen_the_slab_width() -> None:
     widths, areas, _ = robust_section_widths(holed, holed, 0.0, n_sections=20)
     assert widths.max() < 1.2 * 1.08
     assert areas.sum() == pytest.approx(24.0, rel=0.06)
+
+
+def test_shifted_slab_grid_keeps_width_and_area() -> None:
+    # a quarter-slab shift adds one slab; the end slabs are 3/4 and 1/4 of a step long inside the strip
+    rng = np.random.default_rng(21)
+    pts = strip(20.0, 1.2, 9600, rng)[:, :2]
+    widths, areas, step = robust_section_widths(pts, pts, 0.0, n_sections=20, phase=0.25)
+    assert len(widths) == 21 and step == pytest.approx(1.0, rel=0.01)
+    assert np.median(widths) == pytest.approx(1.2, rel=0.06)
+    assert areas.sum() == pytest.approx(24.0, rel=0.03)
+
+
+def lanceolate_blade(n: int, rng: np.random.Generator) -> np.ndarray:
+    """n flat points of a 20 x 1.2 blade whose width follows sin(pi x / 20) ** 0.5."""
+    x, y = rng.random(4 * n) * 20.0, rng.uniform(-0.6, 0.6, 4 * n)
+    return np.stack([x, y], 1)[np.abs(y) < 0.6 * np.sin(np.pi * x / 20.0) ** 0.5][:n]
+
+
+def test_width_over_shifted_grids_moves_less_when_the_leaf_is_halved(monkeypatch: pytest.MonkeyPatch) -> None:
+    # one grid's widest slab depends on where its boundaries fall, which a half of the points moves
+    changes = {}
+    for phases in (1, surface.WIDTH_PHASES):
+        monkeypatch.setattr(surface, "WIDTH_PHASES", phases)
+        moved, errors = [], []
+        for seed in range(12):
+            rng = np.random.default_rng(seed)
+            pts = lanceolate_blade(1500, rng)
+            width = slab_estimates(pts, pts, 0.0).width
+            errors.append(width / 1.2 - 1.0)
+            moved += [abs(slab_estimates(pts[rng.random(len(pts)) < 0.5], pts, 0.0).width / width - 1.0)
+                      for _ in range(6)]
+        changes[phases] = float(np.median(moved))
+        assert abs(np.median(errors)) < 0.04
+    assert changes[surface.WIDTH_PHASES] < 0.9 * changes[1]
 
 
 def test_noisy_tapering_blade_area_is_not_read_large() -> None:

@@ -356,8 +356,12 @@ def _slab_extents(b: np.ndarray, bins: np.ndarray, counts: np.ndarray, sigma: fl
 
 
 def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.0, n_sections: int = 50,
-                          min_points: int = 20, reliable_fraction: float = 0.5) -> Tuple[np.ndarray, np.ndarray, float]:
+                          min_points: int = 20, reliable_fraction: float = 0.5,
+                          phase: float = 0.0) -> Tuple[np.ndarray, np.ndarray, float]:
     """(widths [n], areas [n], section step) of a flat sheet from the spread of its points, corrected for noise.
+
+    `phase` in [0, 1) shifts the slab boundaries back by that fraction of a step: the grid then has n_sections + 1
+    slabs, the first (1 - phase) and the last phase of a step long inside the sheet (their areas follow those lengths).
 
     Sections are slabs perpendicular to the PCA axis of `axis_uv`; a slab's width is the sum of its two
     sides' extents from the 90 % quantile of their distances, corrected for in-plane noise of standard
@@ -376,15 +380,19 @@ def robust_section_widths(uv: np.ndarray, axis_uv: np.ndarray, sigma: float = 0.
     b = uv @ np.array([-w[1], w[0]])
     lo, hi = a.min(), a.max()
     step = (hi - lo) / n_sections
-    bins = np.minimum(((a - lo) / max(step, 1e-12)).astype(np.int64), n_sections - 1)
-    counts = np.bincount(bins, minlength=n_sections).astype(np.float64)
+    n = n_sections + (1 if phase > 0 else 0)
+    bins = np.minimum(((a - lo) / max(step, 1e-12) + phase).astype(np.int64), n - 1)
+    counts = np.bincount(bins, minlength=n).astype(np.float64)
     widths = _slab_extents(b, bins, counts, sigma, min_points)
-    areas = widths * step
-    judged = uniform_filter1d(widths, size=3, mode="mirror") if n_sections >= JUDGE_MIN_SLABS else widths
+    lengths = np.full(n, step)
+    if phase > 0:
+        lengths[0], lengths[-1] = (1.0 - phase) * step, phase * step
+    areas = widths * lengths
+    judged = uniform_filter1d(widths, size=3, mode="mirror") if n >= JUDGE_MIN_SLABS else widths
     good = np.flatnonzero((widths > 0) & (judged >= reliable_fraction * judged.max()))
     if len(good):
         density = counts[good] / areas[good]
-        bad = np.setdiff1d(np.arange(n_sections), good)
+        bad = np.setdiff1d(np.arange(n), good)
         if len(bad):
             nearest = np.argmin(np.abs(good[None, :] - bad[:, None]), axis=1)
             areas[bad] = counts[bad] / density[nearest]

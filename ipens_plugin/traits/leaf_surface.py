@@ -77,6 +77,12 @@ MIN_SLAB_MIN_POINTS = 6
 WIDTH_SMOOTH_FRACTION = 0.1
 """Running mean over a tenth of the width slabs before taking the widest: one slab's scatter does not set it,
 and the window keeps the peak of a tapering blade (a 9-of-50 median cut it by 2-4 %)."""
+WIDTH_PHASES = 4
+"""`width` is the mean over 4 slab grids, shifted by quarters of a slab: where a grid's boundaries fall is chance, and a
+subsampled leaf is cut elsewhere (real maize leaves, median width change at half the points 4.0 -> 3.3 %, at a
+quarter 7.4 -> 6.9 %, with 1 mm noise 4.1 -> 3.7 %; 2 grids 3.4 / 7.6 / 3.5 %, 8 grids 3.3 / 6.9 / 3.5 %). The area
+stays on one grid: shifted grids moved it more (two: 4.5 -> 5.8 % at half the points, their short end slabs read
+few points), and grids whose end slabs absorb the shift left it as it was (4.5 %)."""
 
 
 @dataclass(frozen=True)
@@ -90,19 +96,24 @@ class SheetSlabs:
 
 
 def slab_estimates(flat: np.ndarray, axis_uv: np.ndarray, sigma: float) -> SheetSlabs:
-    """Width (widest smoothed slab) and area (sum of slabs) of flat points [M, 2], slabs across the PCA axis of `axis_uv`."""
+    """Width (widest smoothed slab, mean over the WIDTH_PHASES grids that measure one) and area (sum of slabs).
+
+    Flat points [M, 2], slabs across the PCA axis of `axis_uv`; support: the unshifted width grid's measured share.
+    """
     n = len(flat)
     n_width = int(np.clip(n // WIDTH_SLAB_POINTS, 3, 50))
     min_width = int(np.clip(n // (2 * n_width), MIN_SLAB_MIN_POINTS, MAX_SLAB_MIN_POINTS))
-    widths, _, _ = robust_section_widths(flat, axis_uv, sigma, n_sections=n_width, min_points=min_width)
+    window = max(1, int(round(WIDTH_SMOOTH_FRACTION * n_width)))
+    grids = [robust_section_widths(flat, axis_uv, sigma, n_sections=n_width, min_points=min_width,
+                                   phase=k / WIDTH_PHASES)[0] for k in range(WIDTH_PHASES)]
     n_area = int(np.clip(n // AREA_SLAB_POINTS, 3, 50))
     min_area = int(np.clip(n // (2 * n_area), MIN_SLAB_MIN_POINTS, MAX_SLAB_MIN_POINTS))
     _, areas, _ = robust_section_widths(flat, axis_uv, sigma, n_sections=n_area, min_points=min_area)
-    if widths.max() <= 0 or areas.sum() <= 0:
+    measured = [widths for widths in grids if widths.max() > 0]  # a shifted grid can leave every slab short
+    if not measured or areas.sum() <= 0:
         raise TraitError("degenerate shape (flattened leaf has no width)")
-    window = max(1, int(round(WIDTH_SMOOTH_FRACTION * n_width)))
-    width = float(uniform_filter1d(widths, size=window, mode="nearest").max())
-    return SheetSlabs(width=width, area=float(areas.sum()), support=float((widths > 0).mean()))
+    width = float(np.mean([uniform_filter1d(widths, size=window, mode="nearest").max() for widths in measured]))
+    return SheetSlabs(width=width, area=float(areas.sum()), support=float((grids[0] > 0).mean()))
 
 
 def _near_sheet(points: np.ndarray, dense: np.ndarray, spacing: float, sigma: float) -> np.ndarray:
