@@ -20,7 +20,8 @@ once per installation). Values match `grid_sample(align_corners=True)` to float 
 from __future__ import annotations
 
 import threading
-from typing import Tuple
+from contextlib import contextmanager
+from typing import Iterator, Tuple
 
 import numba
 import numpy as np
@@ -187,9 +188,12 @@ def _trilinear_backward(grad_out, corners, weights, grad_grid):  # pragma: no co
             grad_grid[corners[i, k]] += weights[i, k] * grad_out[i]
 
 
-def _threads() -> int:
-    """As many kernel threads as torch uses."""
-    return max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+@contextmanager
+def _launch() -> Iterator[None]:
+    """One parallel kernel launch at a time (`_LAUNCH`), on as many threads as torch uses."""
+    with _LAUNCH:
+        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+        yield
 
 
 def _channels_last(planes: Tensor) -> np.ndarray:
@@ -207,8 +211,7 @@ class _TriplaneProduct(torch.autograd.Function):
         reads = torch.empty(points, 3, channels)
         corners = torch.empty(points, 3, 4, dtype=torch.int32)
         weights = torch.empty(points, 3, 4)
-        with _LAUNCH:
-            numba.set_num_threads(_threads())
+        with _launch():
             _triplane_forward(coords.detach().numpy(), _channels_last(planes), resolution, border,
                               out.numpy(), reads.numpy(), corners.numpy(), weights.numpy())
         ctx.save_for_backward(reads, corners, weights)
@@ -220,8 +223,7 @@ class _TriplaneProduct(torch.autograd.Function):
         reads, corners, weights = ctx.saved_tensors
         three, channels, height, width = ctx.plane_shape
         grad_table = torch.zeros(three, height, width, channels)
-        with _LAUNCH:
-            numba.set_num_threads(_threads())
+        with _launch():
             _triplane_backward(grad_out.contiguous().numpy(), reads.numpy(), corners.numpy(), weights.numpy(),
                                grad_table.view(three, height * width, channels).numpy())
         return grad_table.permute(0, 3, 1, 2), None, None
@@ -234,8 +236,7 @@ class _Trilinear(torch.autograd.Function):
         out = torch.empty(points)
         corners = torch.empty(points, 8, dtype=torch.int32)
         weights = torch.empty(points, 8)
-        with _LAUNCH:
-            numba.set_num_threads(_threads())
+        with _launch():
             _trilinear_forward(coords.detach().numpy(), grid.detach().contiguous()[0, 0].numpy(), out.numpy(),
                                corners.numpy(), weights.numpy())
         ctx.save_for_backward(corners, weights)
@@ -266,8 +267,7 @@ def triplane_product(planes: Tensor, coords: Tensor, border: bool) -> Tensor:
     if torch.is_grad_enabled() and planes.requires_grad:
         return _TriplaneProduct.apply(planes, coords, border)
     out = torch.empty(len(coords), planes.shape[1])
-    with _LAUNCH:
-        numba.set_num_threads(_threads())
+    with _launch():
         _triplane_values(coords.numpy(), _channels_last(planes), planes.shape[-1], border, out.numpy())
     return out
 
