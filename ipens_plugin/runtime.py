@@ -15,8 +15,9 @@
   32 MiB from the heap, up to 1 GiB of free heap kept), unless the user set malloc's own
   tunables. By default it returns large blocks and trims the heap, and a training step's
   fresh tensors (the lookups' buffers, the 192^3 grid's gradient) are then mapped in again,
-  page by page: 2.2 M page faults in a process of 340 ipens-lite steps, 7.3 s of system time, against
-  0.31 M and 2.9 s kept (user time the same; AMD EPYC, 2 cores); the heap stays ~130 MB larger.
+  page by page: 2.2 M page faults in a process of 340 ipens-lite steps, 7.3 s of system
+  time, against 0.31 M and 2.9 s kept (user time the same; AMD EPYC, 2 cores); the heap
+  stays ~130 MB larger.
 
 `ns-train` imports nerfstudio and torch before it loads this plugin, too late for both, so
 `scripts/setup_env.sh` installs `ipens_runtime.pth` into the environment: Python's site module

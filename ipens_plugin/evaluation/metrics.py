@@ -22,8 +22,8 @@ def transfer_labels(pred_points: np.ndarray, true_points: np.ndarray, true_insta
                     tol: float) -> np.ndarray:
     """The true instance at each predicted point: that of its nearest true point within `tol`, else 0.
 
-    The search stops at `tol`: an unbounded nearest-neighbour query from the pot and soil points of an
-    export to a plant's surface took 10 s of the demo's 0.2 s (the tree cannot prune far queries)."""
+    The search stops at `tol`: the tree cannot prune an unbounded query from an export's pot and soil
+    points, far from the plant's surface (10 s a call in the demo's evaluation, 0.2 s bounded)."""
     out = np.zeros(len(pred_points), dtype=np.int64)
     if len(true_points) == 0 or len(pred_points) == 0:
         return out

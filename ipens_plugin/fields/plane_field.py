@@ -43,9 +43,9 @@ class MultiPlaneEncoding(nn.Module):
     cores of an Intel Xeon). It is not used because it initialises the planes with
     0.1 * N(0, 1), so the product starts near zero (mean |feature| 1.5e-4) with random signs
     and each plane's gradient is scaled by the other two, where these planes start uniform in
-    [0.1, 0.5] (products in [0.001, 0.125], as K-Planes initialises products); because it renames the parameters (`plane_coef` for
-    `planes.N`), so fields trained so far would no longer load; and because several resolutions
-    would still need this wrapper. Its padding is fixed to zeros, which would not matter here
+    [0.1, 0.5] (products in [0.001, 0.125], as K-Planes initialises products); because it
+    renames the parameters (`plane_coef` for `planes.N`), so fields trained so far would no
+    longer load; and because several resolutions would still need this wrapper. Its padding is fixed to zeros, which would not matter here
     (contracted positions stay inside the scene planes).
     """
 
