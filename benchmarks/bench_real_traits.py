@@ -194,7 +194,7 @@ def plot_worst(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], worst: Lis
         p = voxel_downsample(project_to_local_planes(preprocess(raw, config)), config.voxel_size)
         spacing = mean_spacing(p)
         line = centerline(p, spacing)
-        chart = midrib_chart(p, line, max(3 * spacing, line.length / 100))
+        chart = midrib_chart(p, line, max(3 * spacing, line.length / 100)).uv
         _, faces = sheet_alpha_mesh(p, chart, LEAF_ALPHA_SPACINGS * spacing)
         uv = arap_flatten(p, faces, chart).uv
         centred = p - p.mean(axis=0)

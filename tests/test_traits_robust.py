@@ -153,10 +153,41 @@ def test_curled_cross_section_unrolls_in_the_midrib_chart() -> None:
     pts = np.stack([s, radius * np.sin(a), radius * (1.0 - np.cos(a))], 1)
     line = centerline(pts, mean_spacing(pts))
     chart = midrib_chart(pts, line, bin_width=0.5)
-    across = chart[:, 1]
+    across = chart.uv[:, 1]
     # uniform across the unrolled width: std = W / sqrt(12); a projection would give 2 / pi of the width
     assert np.std(across) * np.sqrt(12.0) == pytest.approx(width, rel=0.03)
     assert abs(np.corrcoef(across, u)[0, 1]) > 0.99
+    assert chart.curl_radius == pytest.approx(radius, rel=0.05)
+    flat = midrib_chart(strip(length, width, n, rng), centerline(strip(length, width, n, rng), 0.05), bin_width=0.5)
+    assert flat.curl_radius == np.inf
+
+
+def rolled_twisted_blade(rng: np.random.Generator, width: float, length: float) -> np.ndarray:
+    """A blade rolled 300 deg across and twisted 180 deg along its length, sampled at 400 points / cm^2."""
+    theta = np.radians(300.0)
+    radius = width / theta
+    n = int(width * length * 400)
+    arc, x = (rng.random(n) - 0.5) * width, rng.random(n) * length
+    y, z = radius * np.sin(arc / radius), radius * (1.0 - np.cos(arc / radius))
+    tau = np.pi * x / length
+    return np.stack([x, np.cos(tau) * y - np.sin(tau) * z, np.sin(tau) * y + np.cos(tau) * z], 1)
+
+
+@pytest.mark.parametrize("seed", [21, 24])
+def test_blade_rolled_tighter_than_the_voxel_is_measured_again_finer(seed: int) -> None:
+    # a wheat blade 6 mm wide rolled to a 1.15 mm radius: at the 0.8 mm leaf voxel the mesh cuts across the roll
+    width, length = 0.6, 12.0
+    pts = rolled_twisted_blade(np.random.default_rng(seed), width, length)
+    row = compute_traits(pts, "leaf", "cm")
+    assert "curls tighter than its voxel" in row["note"]
+    assert row["voxel_size"] < 0.5 * 0.08
+    assert row["area"] == pytest.approx(width * length, rel=0.07)
+    assert row["width"] == pytest.approx(width, rel=0.08)
+    fixed = compute_traits(pts, "leaf", "cm", voxel_cm=0.08)  # a voxel the user sets is kept
+    assert fixed["voxel_size"] == pytest.approx(0.08) and "curls" not in str(fixed.get("note", ""))
+    assert abs(fixed["area"] / (width * length) - 1.0) > abs(row["area"] / (width * length) - 1.0)
+    flat = compute_traits(strip(length, width, len(pts), np.random.default_rng(seed)), "leaf", "cm")
+    assert flat["voxel_size"] == pytest.approx(0.08) and "curls" not in str(flat.get("note", ""))
 
 
 def test_tightly_rolled_blade_keeps_its_width_through_the_smoothing() -> None:

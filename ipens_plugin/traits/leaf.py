@@ -42,7 +42,7 @@ from ipens_plugin.traits.meshing import check_manifold
 from ipens_plugin.traits.volume import TraitError
 
 
-def _arc_coordinate(x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, bool]:
+def _arc_coordinate(x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, float]:
     """Across coordinate of one cross-section's points (x along its main direction, y across, midrib at 0).
 
     A curled or rolled blade's section is close to a circular arc: where the algebraic (Kasa) circle fit
@@ -50,7 +50,7 @@ def _arc_coordinate(x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, bool]:
     scatter about the straight section (a flat or noisy section fits no better than its line, and a
     collinear one fits any circle through it), the coordinate is the arc length from
     the midrib's foot around that circle, which unrolls a U or a roll that a projection would fold onto
-    itself; otherwise it is x. Returns (coordinate, curled).
+    itself; otherwise it is x. Returns (coordinate, the arc's radius; inf for a section read as straight).
     """
     spread = float(np.sqrt(np.mean(x * x + y * y)))
     if len(x) >= 5 and spread > 0:
@@ -61,18 +61,29 @@ def _arc_coordinate(x: np.ndarray, y: np.ndarray) -> Tuple[np.ndarray, bool]:
         if 0 < radius < CURL_RADIUS_SPREADS * spread and residual < CURL_FIT_GAIN * float(np.std(y)):
             angle = np.arctan2(y - b, x - a) - np.arctan2(-b, -a)
             angle = (angle + np.pi) % (2.0 * np.pi) - np.pi
-            return radius * angle, True
-    return x, False
+            return radius * angle, radius
+    return x, np.inf
 
 
 CURL_RADIUS_SPREADS = 1.5
 """A section is read as an arc when its fitted circle's radius is under 1.5 x the section's RMS spread (a flat
 or gently bent blade fits a far larger circle; a U-shaped one fits a radius of about its spread)."""
 CURL_FIT_GAIN = 0.5
+CURLED_MIN_SHARE = 1.0 / 3.0
+"""A leaf curls when a third of its sections do: at the 0.8 mm leaf voxel a rolled wheat blade of 1 mm radius reads
+about half its sections as arcs (0.48 on one generated blade), flat and noisy blades 0-2 %."""
 
 
-def midrib_chart(points: np.ndarray, line: Centerline, bin_width: float) -> np.ndarray:
-    """[N, 2] chart (arc length, signed across-offset) of the leaf points around its midrib.
+@dataclass(frozen=True)
+class MidribChart:
+    uv: np.ndarray
+    """[N, 2] (arc length along the midrib, signed across-offset), dataset units."""
+    curl_radius: float
+    """Median arc radius of the curled sections where at least CURLED_MIN_SHARE of the sections are, else inf (dataset units)."""
+
+
+def midrib_chart(points: np.ndarray, line: Centerline, bin_width: float) -> MidribChart:
+    """The chart (arc length, signed across-offset) of the leaf points around its midrib, and how tightly it curls.
 
     The across-offset follows a curled section's arc (`_arc_coordinate`), so U-shaped and rolled blades
     unroll in the chart as flat ones do.
@@ -104,10 +115,14 @@ def midrib_chart(points: np.ndarray, line: Centerline, bin_width: float) -> np.n
     # the second section axis completes a right-handed frame with the tangent, so arcs turn the same way
     y = np.einsum("ij,ij->i", offset, np.cross(line.tangent, across[b]))
     v = x.copy()
+    radii = []
     for k in np.unique(b):
         sel = b == k
-        v[sel], _ = _arc_coordinate(x[sel], y[sel])
-    return np.stack([s - lo, v], axis=1)
+        v[sel], radius = _arc_coordinate(x[sel], y[sel])
+        radii.append(radius)
+    curled = np.isfinite(radii)
+    curl_radius = float(np.median(np.asarray(radii)[curled])) if curled.mean() >= CURLED_MIN_SHARE else np.inf
+    return MidribChart(np.stack([s - lo, v], axis=1), curl_radius)
 
 
 def _local_frames(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -186,7 +186,8 @@ def leaf_surface(points: np.ndarray, line: Optional[Centerline], spacing: float,
     chart = None
     if line is not None:
         try:
-            chart = midrib_chart(points, line, bin_width=max(3.0 * spacing, line.length / 100.0))
+            midrib = midrib_chart(points, line, bin_width=max(3.0 * spacing, line.length / 100.0))
+            chart, out["curl_radius"] = midrib.uv, midrib.curl_radius
         except TraitError as err:
             reasons.append(f"midrib chart: {err}")
     if chart is not None:

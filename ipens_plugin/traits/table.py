@@ -37,7 +37,8 @@ from tqdm import tqdm
 
 from ipens_plugin.formats.instances import read_labelled_cloud
 from ipens_plugin.formats.traits_csv import write_traits_csv
-from ipens_plugin.traits.leaf_surface import leaf_surface, smooth_sheet
+from ipens_plugin.geometry.units import units_per_cm
+from ipens_plugin.traits.leaf_surface import MESH_NOISE_VOXELS, leaf_surface, smooth_sheet
 from ipens_plugin.traits.length import Centerline, centerline, main_branch, paper_walk_length
 from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
@@ -170,9 +171,35 @@ def _midrib(points: np.ndarray, spacing: float, row: _Row) -> Optional[Centerlin
     return line
 
 
+CURL_REFINE_VOXELS = 2.5
+"""A leaf whose midrib chart reads its sections curled tighter than 2.5 voxel edges (the median arc radius) is
+measured again at a finer voxel: a rolled wheat blade of 1-1.5 mm radius at the 0.8 mm leaf voxel keeps a handful
+of vertices around its roll, the mesh cuts across it, and the blade read 10-45 % narrow. The chart reads a roll's
+radius about 25 % short at the default voxel (rice blades of 1.8-2.4 mm read 1.3-1.8 mm)."""
+CURL_VOXELS_PER_RADIUS = 3.0
+"""The finer voxel edge is a third of the read arc radius (generated rolled wheat blades: 0.4 mm left them 2-21 %
+narrow, 0.3 mm 0.4-3 %, except one of 1.0 mm radius, -29 %)."""
+CURL_MAX_POINTS = 20000
+"""The finer voxel keeps at most about this many points (a dense scan of a large curled leaf stays tractable)."""
+
+
+def _curl_voxel(curl_radius: float, voxel: float, sigma: float, n_used: int, n_raw: int) -> Optional[float]:
+    """The finer voxel edge (dataset units) at which a tightly curled leaf is measured again, or None.
+
+    None where the leaf does not curl tighter than CURL_REFINE_VOXELS edges, where it already keeps nearly every
+    point, or where the noise sets the mesh's edge (`smooth_sheet`'s floor of MESH_NOISE_VOXELS sigma).
+    """
+    if not curl_radius < CURL_REFINE_VOXELS * voxel or n_used >= 0.8 * n_raw:
+        return None
+    finer = max(curl_radius / CURL_VOXELS_PER_RADIUS, MESH_NOISE_VOXELS * sigma,
+                voxel * np.sqrt(n_used / CURL_MAX_POINTS))
+    return float(finer) if finer < 0.8 * voxel else None
+
+
 def _leaf(points: np.ndarray, line: Optional[Centerline], spacing: float, voxel: float, dense: np.ndarray,
-          sigma: float, notes: List[str]) -> Dict[str, object]:
+          sigma: float, notes: List[str], keep: Dict[str, object]) -> Dict[str, object]:
     out, note = leaf_surface(points, line, spacing, voxel, dense, sigma)
+    keep["curl_radius"] = out.pop("curl_radius", np.inf)
     if note:
         notes.append(f"leaf surface: {note}")
     return out
@@ -230,7 +257,16 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     elif rule == "leaf":
         line = _midrib(pts, spacing, row)
         row.attempt("length_walk", lambda: _walk(pts))
-        row.attempt("leaf surface", lambda: _leaf(pts, line, spacing, config.voxel_size, raw, sigma, row.notes))
+        row.attempt("leaf surface", lambda: _leaf(pts, line, spacing, config.voxel_size, raw, sigma, row.notes, keep))
+        finer = _curl_voxel(float(keep.get("curl_radius", np.inf)), config.voxel_size, sigma, len(pts), len(raw))
+        if voxel_cm is None and finer is not None:
+            refined = compute_traits(points, label, units, instance_id, finer / units_per_cm(units)[0], plant_noise)
+            if all(refined.get(t) is not None for t in ("area", "width")):
+                refined["note"] = "; ".join(
+                    [f"leaf curls tighter than its voxel edge {config.voxel_size:.3g} (arc radius "
+                     f"{float(keep['curl_radius']):.3g}): measured again at {finer:.3g}"]
+                    + ([str(refined["note"])] if "note" in refined else []))
+                return refined
     elif rule == "stem":
         row.attempt("length", lambda: _length(pts, spacing))
         row.attempt("length_walk", lambda: _walk(pts))
