@@ -373,3 +373,24 @@ def test_noisy_leaf_and_grain_rows_stay_close() -> None:
     row = compute_traits(grain, "grain", "cm")
     assert row["volume"] == pytest.approx(4 / 3 * np.pi * 0.35 * 0.15 * 0.1, rel=0.05)
     assert row["volume_alpha"] > 0 and row["volume_ellipsoid"] == row["volume"]
+
+
+def pointed_strip(rng: np.random.Generator, n: int, length: float = 20.0, width: float = 1.0,
+                  taper: float = 0.4) -> np.ndarray:
+    """n points uniform on a flat strip with a square base and a tip narrowing linearly over `taper` of its length."""
+    x, y = rng.random(8 * n) * length, (rng.random(8 * n) - 0.5) * width
+    inside = np.abs(y) <= 0.5 * width * np.clip((length - x) / (taper * length), 0.0, 1.0)
+    return np.stack([x[inside], y[inside], np.zeros(inside.sum())], 1)[:n]
+
+
+@pytest.mark.parametrize("n", [2000, 500])
+def test_length_counts_the_gap_beyond_the_outermost_points(n: int) -> None:
+    # the outermost points of a pointed tip fall short of it, the more so the sparser the sample
+    lengths, ranges = [], []
+    for seed in range(8):
+        pts = pointed_strip(np.random.default_rng(seed), n)
+        line = centerline(pts, mean_spacing(pts))
+        lengths.append(line.length / 20.0 - 1.0)
+        ranges.append(np.ptp(line.s) / 20.0 - 1.0)
+    assert np.mean(ranges) < -0.01  # the points' own extent reads short
+    assert abs(np.mean(lengths)) < 0.006 and abs(np.mean(lengths)) < 0.5 * abs(np.mean(ranges))

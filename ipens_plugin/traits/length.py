@@ -12,7 +12,8 @@ Two methods:
   projected onto the polyline and the bins are rebuilt along that arc length (perpendicular
   cross-sections), twice. The length is the arc-length range of the projected points, with the
   polyline extended along its end tangents, so a pointed tip, a square leaf base and a stem's cut
-  end all count in full, and centroid averaging removes the across-blade zig-zag.
+  end all count in full, and centroid averaging removes the across-blade zig-zag; plus each end's
+  expected gap beyond its outermost point (`end_gaps`), which grows as the sampling thins.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
+from scipy.special import gammaln
 
 from ipens_plugin.traits.volume import TraitError
 
@@ -144,7 +146,7 @@ class Centerline:
     tangent: np.ndarray
     """[N, 3] unit tangent of the curve at each foot point."""
     length: float
-    """s.max() - s.min()."""
+    """s.max() - s.min() plus the expected gaps between the outermost points and the organ's ends (`end_gaps`)."""
 
 
 def _smooth(curve: np.ndarray, passes: int = 2) -> np.ndarray:
@@ -251,6 +253,38 @@ def main_branch(points: np.ndarray, k: int = 8) -> np.ndarray:
     return points[offset <= MAIN_BRANCH_RADII * np.median(offset)]
 
 
+END_GAP_POINTS = 10
+"""`end_gaps` reads each end's gap from the spread of its 10 outermost points along the axis (generated leaves, clean:
+length -2.6 -> -1.5 % signed median; 5 and 20 points gave -1.5 and -1.2 %, with the real leaves' consistency alike)."""
+
+
+def end_gaps(s: np.ndarray, lateral: np.ndarray, k: int = END_GAP_POINTS) -> Tuple[float, float]:
+    """Expected distances (low end, high end) from the outermost axis coordinates `s` [N] to the organ's true ends.
+
+    The outermost point of a sample falls short of the end, and the more so the sparser the sample: a pointed
+    leaf tip holds few points near its end, and real maize leaves read 5 % short at a quarter of their points.
+    Each end's gap is read from the spread of its k + 1 outermost points along the axis, under two models: a
+    square end (a leaf's base, a stem's cut), where the points' density along the axis is even and the gap is
+    1 / k of the spread; and a pointed tip, where the blade narrows linearly, the density grows linearly from the
+    end, the j-th outermost point lies at t_j ~ c sqrt(Gamma_j) (Gamma_j the j-th arrival of a unit Poisson
+    process), and the gap is Gamma(3/2) / (Gamma(k + 3/2) / Gamma(k + 1) - Gamma(3/2)) of it (0.37 for k = 10).
+    The models are weighted by how wide the end is: the median `lateral` offset (distance from the axis) of its
+    k + 1 points over that of all points, 1 for a square end, near 0 for a point.
+    """
+    k = min(k, (len(s) - 1) // 2)
+    if k < 1:
+        return 0.0, 0.0
+    half = float(np.exp(gammaln(1.5)))
+    pointed = half / (float(np.exp(gammaln(k + 1.5) - gammaln(k + 1.0))) - half)
+    order = np.argsort(s)
+    overall = max(float(np.median(lateral)), 1e-12)
+    gaps = []
+    for outer in (order[:k + 1], order[len(s) - 1 - k:]):
+        square = float(np.clip(np.median(lateral[outer]) / overall, 0.0, 1.0))
+        gaps.append(float(np.ptp(s[outer])) * (square / k + (1.0 - square) * pointed))
+    return gaps[0], gaps[1]
+
+
 def centerline(points: np.ndarray, spacing: float, bin_width: Optional[float] = None, iterations: int = 2,
                k: int = 8) -> Centerline:
     """Midrib / axis of an elongated organ (see module docstring). bin_width defaults to max(3 x spacing, L/200)."""
@@ -280,4 +314,4 @@ def centerline(points: np.ndarray, spacing: float, bin_width: Optional[float] = 
             break
         curve = new_curve
         s, foot, tangent = project_to_polyline(points, curve, span)
-    return Centerline(curve=curve, s=s, foot=foot, tangent=tangent, length=float(s.max() - s.min()))
+    return Centerline(curve=curve, s=s, foot=foot, tangent=tangent, length=float(s.max() - s.min() + sum(end_gaps(s, np.linalg.norm(points - foot, axis=1)))))
