@@ -18,7 +18,8 @@ Rules (label, case-insensitive; a few synonyms accepted):
   `confidence`, the paper's three area stages `area_hull`, `area_repaired`, `area_subdivided`,
   `length_walk` (paper's greedy walk), `width_max_raw` (paper's plain maximum), `arap_energy`, and
   the mesh-rim estimates `width_mesh`, `area_mesh`. The leaf's points are first moved onto local
-  quadrics over a patch that grows with the noise (`leaf_surface.smooth_sheet`).
+  quadrics over a patch that grows with the noise (`leaf_surface.smooth_sheet`); a leaf whose sections curl
+  tighter than CURL_REFINE_VOXELS voxel edges is measured again at a finer voxel, and `note` says so.
 - stem (culm, tiller): `length`, with `length_walk`.
 - anything else: the generic figures `volume`, `area` (closed surface) and `length` (axis).
 Every figure that cannot be computed is left empty and the `note` column says why.
