@@ -9,7 +9,7 @@ decimetres (it spans 4.7 units, 0.02 apart) and scaled to millimetres.
 
 Prints:
 - the share of leaves with >= 50 points that get an area, a length and a width (target >= 99 %),
-  per folder, and the methods used;
+  per folder, the methods used, and how many leaves curled tightly enough to be measured again at a finer voxel;
 - the time of the whole trait table per plant (target <= 15 s);
 - consistency: the median |relative change| of area, length and width of every such leaf at 50 % and
   25 % random subsampling (targets 3 % and 6 %) and with 1 mm Gaussian noise per coordinate (3 %);
@@ -31,6 +31,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
+from ipens_plugin.traits.preprocess import config_for
 from ipens_plugin.traits.table import compute_traits, traits_rows
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real-plants" / "label3dmaize"
@@ -69,6 +70,8 @@ def coverage_and_time(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]]) -> 
     rows_by_plant: Dict[str, Dict[int, dict]] = {}
     per_folder = collections.defaultdict(lambda: [0, 0])
     methods: collections.Counter = collections.Counter()
+    leaf_voxel_mm = config_for("leaf", "mm")[0].voxel_size
+    refined = 0
     times: List[float] = []
     cpu: List[float] = []
     for name, (folder, pts, ids) in plants.items():
@@ -82,6 +85,7 @@ def coverage_and_time(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]]) -> 
                 per_folder[folder][1] += 1
                 per_folder[folder][0] += has_values(r)
                 methods[r.get("method", "none")] += 1
+                refined += 0.0 < float(r["voxel_size"]) < leaf_voxel_mm  # measured again finer: a tight curl
                 if not has_values(r):
                     print(f"  no values: {name} id {r['id']} ({r['n_points']} points): {r.get('note')}")
     total = [sum(v[0] for v in per_folder.values()), sum(v[1] for v in per_folder.values())]
@@ -89,7 +93,7 @@ def coverage_and_time(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]]) -> 
         print(f"  {folder:14s} {ok:4d} / {n:4d} = {ok / max(n, 1):6.1%}")
     share = total[0] / max(total[1], 1)
     print(f"  {'all':14s} {total[0]:4d} / {total[1]:4d} = {share:6.1%}   target >= 99 %: {'met' if share >= 0.99 else 'MISSED'}")
-    print(f"  methods: {dict(methods)}")
+    print(f"  methods: {dict(methods)}; measured again at a finer voxel for a tight curl: {refined}")
     slowest = list(plants)[int(np.argmax(times))]
     print(f"  time per plant: wall median {np.median(times):.1f} s, max {max(times):.1f} s ({slowest}); CPU median "
           f"{np.median(cpu):.1f} s, max {max(cpu):.1f} s; target <= 15 s: {'met' if max(times) <= 15 else 'MISSED'} "
