@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Sequence, Tuple, Type
@@ -27,6 +28,7 @@ from ipens_plugin.checks.preflight import check_inputs
 from ipens_plugin.checks.problems import errors_of
 from ipens_plugin.compat import allow_nerfstudio_checkpoints, flush_denormals
 from ipens_plugin.pipeline import IPENSPipeline, IPENSPipelineConfig
+from ipens_plugin.segmenters.masks import UnknownMaskIdsWarning
 
 # ns-train imports this module through the method entry point, and every IPENS config.yml
 # names it, so ns-train --load-dir, ns-viewer and ns-export import it too: before torch.load
@@ -64,6 +66,10 @@ def refuse_bad_inputs(pipeline: IPENSPipelineConfig, method_name: str) -> None:
     for problem in problems:
         if problem.severity == "warning":
             CONSOLE.print(f"[bold]IPENS[/bold]: {escape(problem.line())}")
+    if masks_dir is not None:
+        # the checks above read the same mask files and named any ids that are no target; the segmenter would
+        # name them again minutes later
+        warnings.filterwarnings("ignore", category=UnknownMaskIdsWarning)
     if errors:
         for problem in errors:
             print(f"ns-train {method_name}: {problem.line()}", file=sys.stderr)

@@ -8,8 +8,10 @@ import shutil
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ipens_plugin.synth import generate_scene
@@ -57,3 +59,34 @@ def test_an_image_that_breaks_while_caching_is_named(pristine: Path, tmp_path: P
     with pytest.raises(ImageReadError) as err:
         config.pipeline.datamanager.setup(device="cpu")
     assert str(broken) in str(err.value)
+
+
+def test_mask_ids_that_are_no_target_are_named_once_before_training(pristine: Path, tmp_path: Path, capsys) -> None:
+    from ipens_plugin.pipeline import prompts_file
+    from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
+    from ipens_plugin.segmenters.choose import make_segmenter
+    from ipens_plugin.segmenters.frames import DatasetFrameSource
+    from ipens_plugin.segmenters.masks import UnknownMaskIdsWarning
+    from ipens_plugin.trainer import refuse_bad_inputs
+
+    scene = Path(shutil.copytree(pristine, tmp_path / "scene"))
+    doc = json.loads((scene / "prompts.json").read_text())
+    doc["targets"] = doc["targets"][:1]  # the true masks then hold every other organ's id
+    (scene / "prompts.json").write_text(json.dumps(doc))
+    config = ipens_lite_trainer_config().pipeline
+    config.datamanager.data, config.prompts = scene, scene / "prompts.json"
+    config.segmenter, config.masks_dir = "masks", scene / "gt" / "masks"
+    segmenter = make_segmenter(config.segmenter, config.masks_dir, config.sam2, config.weightfree, None, "cpu")
+    frames, prompts = DatasetFrameSource(scene), prompts_file(config.prompts, scene)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        segmenter.segment(frames, prompts)  # without the checks: the segmenter names them
+        assert [w for w in caught if issubclass(w.category, UnknownMaskIdsWarning)]
+        caught.clear()
+        refuse_bad_inputs(config, "ipens-lite")  # what ns-train runs first
+        labels = segmenter.segment(frames, prompts)  # what the pipeline runs after training
+    printed = " ".join(capsys.readouterr().out.split())  # the console wraps its lines
+    assert printed.count("ids not among the prompt targets") == 1
+    assert not [w for w in caught if issubclass(w.category, UnknownMaskIdsWarning)]
+    target = doc["targets"][0]["id"]
+    assert labels and all(set(np.unique(m)) <= {0, target} for m in labels.values())

@@ -7,7 +7,8 @@ import pytest
 from ipens_plugin.formats.prompts import parse_prompts
 from ipens_plugin.segmenters.frames import DatasetFrameSource
 from ipens_plugin.formats.label_images import MasksError
-from ipens_plugin.segmenters.masks import UNKNOWN_IDS_DETAILED, PrecomputedMasksSegmenter, unknown_ids_summary
+from ipens_plugin.segmenters.masks import (UNKNOWN_IDS_DETAILED, PrecomputedMasksSegmenter, UnknownMaskIdsWarning,
+                                           unknown_ids_summary)
 from segmenter_helpers import moving_discs, prompts_doc, write_dataset
 
 W, H = 48, 32
@@ -78,7 +79,7 @@ def test_unknown_ids_error_by_default_and_drop_on_request(scene):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = PrecomputedMasksSegmenter(masks_dir, unknown_ids="drop").segment(frames, prompts)
-    assert any("12" in str(w.message) for w in caught)
+    assert any("12" in str(w.message) and issubclass(w.category, UnknownMaskIdsWarning) for w in caught)
     np.testing.assert_array_equal(result[3], _labels(3))
 
 

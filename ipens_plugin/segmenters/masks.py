@@ -25,6 +25,10 @@ from ipens_plugin.segmenters.base import FrameLabels, FrameSource, Segmenter
 from ipens_plugin.segmenters.frames import frame_size_wh, frame_stems
 
 
+class UnknownMaskIdsWarning(UserWarning):
+    """Ids in the masks that no prompt target has were set to 0 (`unknown_ids="drop"`)."""
+
+
 def read_frame_mask(path: Path, size_wh: Tuple[int, int], image_name: str) -> np.ndarray:
     """One frame's label image [H, W], refused unless it has its image's size (`ipens-check` shares this)."""
     labels = read_label_png(path)
@@ -114,5 +118,5 @@ class PrecomputedMasksSegmenter(Segmenter):
             raise no_mask_error(self.masks_dir, stems)
         if unknown:
             warnings.warn(f"masks: ids not among the prompt targets were set to 0: {unknown_ids_summary(unknown)}",
-                          stacklevel=2)
+                          UnknownMaskIdsWarning, stacklevel=2)
         return result
