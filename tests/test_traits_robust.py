@@ -158,7 +158,8 @@ def test_curled_cross_section_unrolls_in_the_midrib_chart() -> None:
     assert np.std(across) * np.sqrt(12.0) == pytest.approx(width, rel=0.03)
     assert abs(np.corrcoef(across, u)[0, 1]) > 0.99
     assert chart.curl_radius == pytest.approx(radius, rel=0.05)
-    flat = midrib_chart(strip(length, width, n, rng), centerline(strip(length, width, n, rng), 0.05), bin_width=0.5)
+    flat_pts = strip(length, width, n, rng)
+    flat = midrib_chart(flat_pts, centerline(flat_pts, mean_spacing(flat_pts)), bin_width=0.5)
     assert flat.curl_radius == np.inf
 
 

@@ -254,8 +254,9 @@ def main_branch(points: np.ndarray, k: int = 8) -> np.ndarray:
 
 
 END_GAP_POINTS = 10
-"""`end_gaps` reads each end's gap from the spread of its 10 outermost points along the axis (generated leaves, clean:
-length -2.6 -> -1.5 % signed median; 5 and 20 points gave -1.5 and -1.2 %, with the real leaves' consistency alike)."""
+"""`end_gaps` reads each end's gap from the spread of its 11 outermost points along the axis (k = 10; generated clean
+leaves: length -2.6 -> -1.8 % signed median). Measured with every end read as a pointed tip: k = 5, 10 and 20 gave
+-1.5, -1.5 and -1.2 %, with the real leaves' consistency alike."""
 
 
 def end_gaps(s: np.ndarray, lateral: np.ndarray, k: int = END_GAP_POINTS) -> Tuple[float, float]:
@@ -314,4 +315,5 @@ def centerline(points: np.ndarray, spacing: float, bin_width: Optional[float] = 
             break
         curve = new_curve
         s, foot, tangent = project_to_polyline(points, curve, span)
-    return Centerline(curve=curve, s=s, foot=foot, tangent=tangent, length=float(s.max() - s.min() + sum(end_gaps(s, np.linalg.norm(points - foot, axis=1)))))
+    gaps = end_gaps(s, np.linalg.norm(points - foot, axis=1))
+    return Centerline(curve=curve, s=s, foot=foot, tangent=tangent, length=float(s.max() - s.min() + sum(gaps)))

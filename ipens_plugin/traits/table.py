@@ -259,8 +259,9 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
         line = _midrib(pts, spacing, row)
         row.attempt("length_walk", lambda: _walk(pts))
         row.attempt("leaf surface", lambda: _leaf(pts, line, spacing, config.voxel_size, raw, sigma, row.notes, keep))
-        finer = _curl_voxel(float(keep.get("curl_radius", np.inf)), config.voxel_size, sigma, len(pts), len(raw))
-        if voxel_cm is None and finer is not None:
+        finer = None if voxel_cm is not None else _curl_voxel(
+            float(keep.get("curl_radius", np.inf)), config.voxel_size, sigma, len(pts), len(raw))
+        if finer is not None:
             refined = compute_traits(points, label, units, instance_id, finer / units_per_cm(units)[0], plant_noise)
             if all(refined.get(t) is not None for t in ("area", "width")):
                 refined["note"] = "; ".join(
