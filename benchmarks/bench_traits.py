@@ -6,7 +6,8 @@ absolute relative error and R^2 against truth, clean and with realistic noise (i
 jitter of sigma = 1 mm on every coordinate, and 20 % of the points dropped on one side: 40 % of
 the points on one half, split by a random horizontal plane through the centroid), then the time
 for one plant of 40 grains, 6 leaves and 3 stems. Every figure comes from `traits_rows` on a labelled cloud of a
-whole plant (N_PLANTS plants), as `ipens-traits` computes it, so the grains use their plant's leaf noise.
+whole plant (`--plants`, 4 by default), as `ipens-traits` computes it, so the grains take their plant's noise: the
+leaves' with 7-8 grains a plant, the grains' joint one with `--plants 1` (30 grains, as on one panicle).
 
 Then realistic leaves (issue 17), one degradation per case on `--n-realistic` leaves each: cross-sections
 curled into a U (180 deg) or rolled (300 deg, with 180 deg of extra twist), folded at the midrib (a 120 deg
@@ -35,8 +36,8 @@ DENSITY = 400.0
 JITTER_CM = 0.1
 DROP_FRACTION = 0.2
 N_PLANTS = 4
-"""The organs are dealt round-robin to this many plants (8 leaves, 7 or 8 grains, 2 spikes, 1 or 2 stems each at the
-defaults), each measured as one labelled cloud by `traits_rows`: the grains take their plant's leaf noise."""
+"""The organs are dealt round-robin to this many plants by default (8 leaves, 7 or 8 grains, 2 spikes, 1 or 2 stems each
+at the defaults), each measured as one labelled cloud by `traits_rows`: the grains take their plant's noise."""
 
 TARGETS = {  # trait: (max median |rel err|, min R^2)
     "leaf length": (0.03, 0.95), "leaf width": (0.08, 0.95), "leaf area": (0.08, 0.95),
@@ -89,14 +90,15 @@ def table(clouds: List[np.ndarray], labels: List[str]) -> List[Dict[str, object]
     return traits_rows(points, instance, {k + 1: lab for k, lab in enumerate(labels)}, "cm", progress=False)
 
 
-def run(organs: List[og.OrganMesh], rng: np.random.Generator, noisy: bool) -> Dict[str, Tuple[list, list]]:
+def run(organs: List[og.OrganMesh], rng: np.random.Generator, noisy: bool,
+        n_plants: int = N_PLANTS) -> Dict[str, Tuple[list, list]]:
     clouds = []
     for organ in organs:
         pts = sample(organ, rng)
         clouds.append(degrade(pts, rng) if noisy else pts)
     rows: Dict[int, Dict[str, object]] = {}
-    for plant in range(N_PLANTS):
-        members = list(range(plant, len(organs), N_PLANTS))
+    for plant in range(n_plants):
+        members = list(range(plant, len(organs), n_plants))
         rows.update(zip(members, table([clouds[k] for k in members], [organs[k].label for k in members])))
     pairs: Dict[str, Tuple[list, list]] = {}
     for k, organ in enumerate(organs):
@@ -251,6 +253,7 @@ def main() -> None:
     parser.add_argument("--only-realistic", action="store_true", help="skip the clean and noisy passes")
     parser.add_argument("--cases", nargs="+", default=list(REALISTIC_CASES), choices=REALISTIC_CASES)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--plants", type=int, default=N_PLANTS, help="plants the organs are dealt to")
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     if args.only_realistic:
@@ -258,10 +261,10 @@ def main() -> None:
         return
     organs = build_organs(args, rng)
     t0 = time.perf_counter()
-    clean = report(run(organs, np.random.default_rng(args.seed + 1), noisy=False),
-                   f"clean surface samples ({DENSITY:.0f} pts/cm^2)")
-    noisy = report(run(organs, np.random.default_rng(args.seed + 2), noisy=True),
-                   f"noisy: {JITTER_CM * 10:.0f} mm jitter, {DROP_FRACTION:.0%} dropped on one side")
+    clean = report(run(organs, np.random.default_rng(args.seed + 1), noisy=False, n_plants=args.plants),
+                   f"clean surface samples ({DENSITY:.0f} pts/cm^2), {args.plants} plants")
+    noisy = report(run(organs, np.random.default_rng(args.seed + 2), noisy=True, n_plants=args.plants),
+                   f"noisy: {JITTER_CM * 10:.0f} mm jitter, {DROP_FRACTION:.0%} dropped on one side, {args.plants} plants")
     print(f"\n  (both passes took {time.perf_counter() - t0:.1f} s)")
     print("\ndegradation (noisy - clean)")
     for name in clean:

@@ -311,33 +311,58 @@ def test_known_noise_is_held_fixed_and_a_clean_grain_still_fits_its_own() -> Non
     assert not fit.sigma_given and fit.volume == pytest.approx(4 / 3 * np.pi * semi.prod(), rel=0.01)
 
 
-def test_grains_take_the_plants_leaf_noise() -> None:
-    # one reconstruction, 1 mm jitter everywhere: two leaves (6000 points each) and 40 grains of ~180 points
-    rng = np.random.default_rng(30)
-    leaves = [rectangle(10, 1.5, 400, rng) for _ in range(2)]
+def noisy_plant(n_grains: int, n_leaves: int, rng: np.random.Generator) -> tuple:
+    """One reconstruction, 1 mm jitter everywhere: leaves (6000 points each), then grains of ~180 points.
+
+    (points, instance, labels, grain volumes)."""
+    leaves = [rectangle(10, 1.5, 400, rng) for _ in range(n_leaves)]
     grains, volumes = [], []
-    for _ in range(40):
+    for _ in range(n_grains):
         semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
         rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
         grains.append(area_uniform_ellipsoid(semi, 180, rng) @ rot.T)
         volumes.append(4 / 3 * np.pi * semi.prod())
     clouds = [c + rng.normal(scale=0.1, size=c.shape) for c in leaves + grains]
-    labels = {k + 1: "leaf" if k < 2 else "grain" for k in range(len(clouds))}
+    labels = {k + 1: "leaf" if k < n_leaves else "grain" for k in range(len(clouds))}
     instance = np.repeat(np.arange(1, len(clouds) + 1), [len(c) for c in clouds])
-    rows = traits_rows(np.concatenate(clouds), instance, labels, "cm", progress=False)
+    return np.concatenate(clouds), instance, labels, volumes
+
+
+def test_many_grains_share_one_noise_fitted_jointly() -> None:
+    rng = np.random.default_rng(30)
+    points, instance, labels, volumes = noisy_plant(40, 2, rng)
+    rows = traits_rows(points, instance, labels, "cm", progress=False)
     assert [r["id"] for r in rows] == list(range(1, 43))
     leaf_sigma = np.median([rows[0]["noise_sigma"], rows[1]["noise_sigma"]])
     assert leaf_sigma == pytest.approx(0.1, rel=0.05)
+    shared = rows[2]["noise_sigma"]
+    assert shared == pytest.approx(0.1, rel=0.05) and shared != pytest.approx(leaf_sigma, rel=1e-6)
     for row in rows[2:]:
-        assert row["noise_sigma"] == pytest.approx(leaf_sigma, rel=1e-9) and "the plant's" in row["note"]
-    plant = np.median([abs(r["volume"] / v - 1.0) for r, v in zip(rows[2:], volumes)])
-    own = np.median([abs(compute_traits(c, "grain", "cm")["volume"] / v - 1.0) for c, v in zip(clouds[2:], volumes)])
-    # 17 % against 34 % with each grain's own sigma (other seeds: 18 / 25 %, 19 / 28 %); the volume follows sigma
-    # about 4x (d ln V / d ln sigma ~ -4 at this size), so this also holds the leaves' estimate to ~2 %
-    assert plant < 0.22 < own
-    alone = traits_rows(np.concatenate(clouds[2:4]), np.repeat([1, 2], 180), {1: "grain", 2: "grain"}, "cm",
+        assert row["noise_sigma"] == pytest.approx(shared, rel=1e-9) and "joint fit of 40 grains" in row["note"]
+    joint = np.median([abs(r["volume"] / v - 1.0) for r, v in zip(rows[2:], volumes)])
+    grains = [points[instance == k + 3] for k in range(40)]
+    own = np.median([abs(compute_traits(c, "grain", "cm")["volume"] / v - 1.0) for c, v in zip(grains, volumes)])
+    # 40 grains hold sigma to a standard error of ~1.6 %; the volume follows sigma about 4x (d ln V / d ln sigma ~ -4
+    # at this size), where each grain's own sigma scatters by tens of per cent
+    assert joint < 0.22 < own
+
+
+def test_few_grains_take_the_leaves_noise_or_their_joint_one() -> None:
+    rng = np.random.default_rng(31)
+    points, instance, labels, _ = noisy_plant(8, 2, rng)
+    rows = traits_rows(points, instance, labels, "cm", progress=False)
+    leaf_sigma = np.median([rows[0]["noise_sigma"], rows[1]["noise_sigma"]])
+    for row in rows[2:]:  # 8 grains fix sigma to ~3.5 %: the leaves' is better
+        assert row["noise_sigma"] == pytest.approx(leaf_sigma, rel=1e-9) and "median of 2 leaves" in row["note"]
+    grains_only = instance > 2
+    rows = traits_rows(points[grains_only], instance[grains_only] - 2, {k: "grain" for k in range(1, 9)}, "cm",
+                       progress=False)
+    assert all("joint fit of 8 grains" in r["note"] for r in rows)
+    assert all(r["noise_sigma"] == pytest.approx(rows[0]["noise_sigma"], rel=1e-9) for r in rows)
+    assert rows[0]["noise_sigma"] == pytest.approx(0.1, rel=0.12)
+    alone = traits_rows(points[instance >= 9], instance[instance >= 9] - 8, {1: "grain", 2: "grain"}, "cm",
                         progress=False)
-    assert all("no leaf gave one" in r["note"] for r in alone)
+    assert all("nor enough noisy grains" in r["note"] for r in alone)
 
 
 def test_quadric_projection_denoises_without_shrinking() -> None:

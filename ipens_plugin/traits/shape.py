@@ -7,15 +7,17 @@
   is written here (scipy's L-BFGS maximises it) because it needs per-component area weights, which the
   coherent-point-drift packages do not take; it beat the method of moments it replaced by 42 % -> 24 %
   median |volume error| on noisy generated grains (numbers in its docstring).
+- `fit_shared_noise`: the one sigma several grains of a reconstruction share, from their summed profile likelihood,
+  with its standard error.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import minimize, minimize_scalar
 from scipy.spatial import cKDTree
 
 from ipens_plugin.traits.volume import TraitError
@@ -197,6 +199,20 @@ def _maximise(theta: np.ndarray, x: np.ndarray, u: np.ndarray, idx: Optional[np.
                            theta[12:]])
 
 
+def _normalise(pts: np.ndarray):
+    """(x, centre, scale, start): the points centred and divided by their largest standard deviation (the optimiser's
+    tolerances then do not depend on the dataset's units), and the moments' ellipsoid as a starting affine map."""
+    if len(pts) < 20:
+        raise TraitError(f"too few points for an ellipsoid fit ({len(pts)})")
+    centre = pts.mean(axis=0)
+    evals, evecs = np.linalg.eigh(np.cov((pts - centre).T))
+    if evals[0] <= 0 or evals[0] / evals[-1] < 1e-8:
+        raise TraitError("degenerate shape (flat or collinear points), no ellipsoid")
+    scale = float(np.sqrt(evals[-1]))
+    start = evecs @ np.diag(np.sqrt(3.0 * evals / evals[-1])) @ evecs.T
+    return (pts - centre) / scale, centre, scale, start
+
+
 def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> EllipsoidFit:
     """Maximum-likelihood ellipsoid and noise level of a surface cloud blurred by isotropic Gaussian noise.
 
@@ -211,29 +227,19 @@ def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> El
     with sigma known): one instance holds no more. `residual` is the RMS relative misfit of the six moments
     along the fitted axes.
 
-    sigma: the noise if known (the plant's, measured on its leaves: `table.plant_noise`); it is then held fixed,
-    unless it is below the coarse components' spacing (a clean cloud: the mixture would be spiky between them).
+    sigma: the noise if known (the plant's: its grains' joint one or its leaves', `table.plant_noise`); it is then
+    held fixed, unless it is below the coarse components' spacing (a clean cloud: the mixture would be spiky between them).
     On the bench's kind of noisy grains sigma given exactly took the median |volume error| from 27 % to 18-20 %, but
     the volume follows sigma steeply (d ln V / d ln sigma -3 to -5 at sigma = the thin semi-axis): sigma 5 % high read
     them 31 % small (signed median), 10 % low 19 % large, so a given sigma must be good to a per cent or two.
     """
     pts = np.asarray(points, dtype=np.float64)
-    if len(pts) < 20:
-        raise TraitError(f"too few points for an ellipsoid fit ({len(pts)})")
-    centre = pts.mean(axis=0)
-    evals, evecs = np.linalg.eigh(np.cov((pts - centre).T))
-    if evals[0] <= 0 or evals[0] / evals[-1] < 1e-8:
-        raise TraitError("degenerate shape (flat or collinear points), no ellipsoid")
-    scale = np.sqrt(evals[-1])
-    x = (pts - centre) / scale  # unit-free: the optimiser's tolerances do not depend on the dataset's units
-    start = evecs @ np.diag(np.sqrt(3.0 * evals / evals[-1])) @ evecs.T
+    x, centre, scale, start = _normalise(pts)
     # a known sigma below the coarse components' spacing (a clean grain, measured on the moments' ellipsoid,
     # which the noise only widens) would make the mixture spiky between them: sigma is then fitted
     fixed = sigma is not None and sigma / scale >= _component_spacing(start)
-    theta = np.concatenate([start.ravel(), np.zeros(3), [np.log(sigma / scale) if fixed else np.log(0.2)]])
-    sub = x
-    if len(x) > MAX_FIT_POINTS:  # first fit on a subset: the likelihood costs points x components per step
-        sub = x[np.random.default_rng(0).choice(len(x), MAX_FIT_POINTS, replace=False)]
+    theta = _start_theta(start, np.log(sigma / scale) if fixed else np.log(0.2))
+    sub = _fit_subset(x)
     theta = _maximise(theta, sub, _COMPONENTS, None, fixed)
     if np.exp(theta[12]) < _component_spacing(theta[:9].reshape(3, 3)):  # sigma below the components' spacing: they are too coarse for the surface
         fine = _FINE_COMPONENTS @ theta[:9].reshape(3, 3).T + theta[9:12]
@@ -241,6 +247,24 @@ def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> El
         theta = _maximise(theta, x, _FINE_COMPONENTS, idx, fixed)
     elif len(sub) < len(x):
         theta = _maximise(theta, x, _COMPONENTS, None, fixed)
+    return _ellipsoid(pts, centre, scale, theta, fixed)
+
+
+def _start_theta(start: np.ndarray, log_sigma: float) -> np.ndarray:
+    """theta = (A [9], t [3], log sigma) of the moments' ellipsoid `start`, in the normalised frame."""
+    return np.concatenate([start.ravel(), np.zeros(3), [log_sigma]])
+
+
+def _fit_subset(x: np.ndarray) -> np.ndarray:
+    """At most MAX_FIT_POINTS of the normalised points (the same ones every call): the likelihood costs points x
+    components per step."""
+    if len(x) <= MAX_FIT_POINTS:
+        return x
+    return x[np.random.default_rng(0).choice(len(x), MAX_FIT_POINTS, replace=False)]
+
+
+def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndarray, fixed: bool) -> EllipsoidFit:
+    """The fit of theta (normalised frame) back in the points' units, with its moment misfit."""
     affine, shift, sigma = theta[:9].reshape(3, 3), theta[9:12], float(np.exp(theta[12]))
     rot, semi, _ = np.linalg.svd(affine)
     semi, sigma = semi * scale, sigma * scale
@@ -250,3 +274,68 @@ def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> El
     return EllipsoidFit(semi_axes=semi, sigma=sigma, centre=centre, axes=axes,
                         residual=_moment_misfit(local, semi, sigma), sigma_given=fixed)
 
+
+SHARED_NOISE_MIN_GRAINS = 5
+"""Grains needed for a joint noise estimate; with fewer, one grain's sigma is worth little more than its own fit's."""
+SHARED_NOISE_MAX_GRAINS = 40
+"""At most this many grains (evenly by order) enter the joint estimate (its standard error ~1.6 % at 40 grains of
+~150 points)."""
+SHARED_NOISE_LOG_TOL = 0.003
+"""The search over log sigma stops at this width (0.3 % in sigma, ~1 % in a grain's volume)."""
+SHARED_NOISE_CURVATURE_STEP = 0.05
+"""The profile's curvature, whose inverse root is the standard error of log sigma, is read over +-5 % in sigma."""
+
+
+@dataclass(frozen=True)
+class SharedNoise:
+    sigma: float
+    """Noise standard deviation per coordinate (dataset units)."""
+    log_se: float
+    """Standard error of log sigma from the profile likelihood's curvature (inf where it is not convex there)."""
+    n_grains: int
+
+
+def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optional[SharedNoise]:
+    """The noise sigma of several grains of one reconstruction, each with its own ellipsoid, and its standard error.
+
+    sigma maximises the grains' summed profile likelihood: every sigma tried refits each grain's ellipsoid with that
+    sigma held fixed, from the moments' start (a fit warm-started from the last sigma's stopped early, on L-BFGS's
+    relative tolerance, and made the profile ragged), and a bounded 1-D search over log sigma takes the best. One
+    grain of ~150 points cannot tell noise from thickness (its own sigma scatters so that its volume reads a median
+    33 % off); several grains share one sigma, to a standard error of about 3.5 % at 8 grains and 1.8 % at 30
+    (generated rice grains, 1 mm noise).
+    Grains enter only where their own first fit is an ellipsoid (moment misfit <= `max_misfit`) wider in noise than
+    the fit's components are apart (a clean cloud's sigma is fitted per grain anyway). None where fewer than
+    SHARED_NOISE_MIN_GRAINS grains qualify, or none of the first SHARED_NOISE_MIN_GRAINS does (a clean cloud: its
+    grains' first fits cost 40 ms each, as their sigma runs to zero).
+    """
+    usable = []
+    for tried, cloud in enumerate(clouds):
+        if tried == SHARED_NOISE_MIN_GRAINS and not usable:
+            return None  # a clean reconstruction: no grain is wider in noise than the components are apart
+        pts = np.asarray(cloud, dtype=np.float64)
+        try:
+            x, centre, scale, start = _normalise(pts)
+        except TraitError:
+            continue
+        sub = _fit_subset(x)
+        theta = _maximise(_start_theta(start, np.log(0.2)), sub, _COMPONENTS, None, fix_sigma=False)
+        if (np.exp(theta[12]) >= _component_spacing(theta[:9].reshape(3, 3))
+                and _ellipsoid(pts, centre, scale, theta, False).residual <= max_misfit):
+            usable.append((sub, scale, start, theta[12] + np.log(scale)))
+    if len(usable) < SHARED_NOISE_MIN_GRAINS:
+        return None
+    usable = [usable[k] for k in np.unique(np.linspace(0, len(usable) - 1, SHARED_NOISE_MAX_GRAINS).round().astype(int))]
+
+    def total(log_sigma: float) -> float:
+        return sum(_negative_loglik(_maximise(_start_theta(start, log_sigma - np.log(scale)), x, _COMPONENTS, None,
+                                              fix_sigma=True), x, _COMPONENTS)[0]
+                   for x, scale, start, _ in usable)
+
+    guess = float(np.median([own for *_, own in usable]))
+    best = minimize_scalar(total, bounds=(guess - 0.5, guess + 0.5), method="bounded",
+                           options={"xatol": SHARED_NOISE_LOG_TOL})
+    step = SHARED_NOISE_CURVATURE_STEP
+    curvature = (total(best.x + step) + total(best.x - step) - 2.0 * best.fun) / step ** 2
+    log_se = float(1.0 / np.sqrt(curvature)) if curvature > 0 else float("inf")
+    return SharedNoise(float(np.exp(best.x)), log_se, len(usable))

@@ -5,9 +5,10 @@ Rules (label, case-insensitive; a few synonyms accepted):
   (`volume_ellipsoid`, `shape.fit_ellipsoid_noisy`, with its `noise_sigma`) when its moments fit
   within ELLIPSOID_MAX_MISFIT, else the alpha-complex solid (`volume_alpha`). A rice grain is close to an
   ellipsoid, and the fit takes the noise out, while any solid around jittered points inflates by the
-  jitter (1 mm is half a grain's thickness). In `traits_rows` the noise sigma is the plant's, the median
-  of its leaves' (`plant_noise`), held fixed in the fit; the grain fits its own only where no leaf gave
-  one or the plant's is below the fit's resolution (a clean cloud). `note` says which.
+  jitter (1 mm is half a grain's thickness). In `traits_rows` the noise sigma is the plant's (`plant_noise`):
+  its grains' joint one where enough grains fix it, else the median of its leaves', held fixed in the fit; the
+  grain fits its own only where neither gave one or the plant's is below the fit's resolution (a clean
+  cloud). `note` says which.
 - panicle (spike, ear): `volume` = the alpha-complex solid of the points after quadric MLS
   projection (`preprocess.project_to_local_quadrics`); `volume_alpha` is the solid without it.
 - grain, panicle extras: `volume_voxels` (paper), `volume_hull` (convex hull) and the surface's
@@ -44,7 +45,7 @@ from ipens_plugin.traits.length import Centerline, centerline, main_branch, pape
 from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
                                             project_to_local_quadrics)
-from ipens_plugin.traits.shape import fit_ellipsoid_noisy
+from ipens_plugin.traits.shape import fit_ellipsoid_noisy, fit_shared_noise
 from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
 
 
@@ -73,19 +74,33 @@ class PlantNoise:
     """Where it came from, for the row's note."""
 
 
-def plant_noise(rows: List[Dict[str, object]]) -> Optional[PlantNoise]:
-    """The median of the leaves' `noise_sigma` (None when no leaf row has one).
+SHARED_NOISE_MAX_SE = 0.03
+"""The grains' joint noise is taken over the leaves' where its standard error (in log sigma) is at most 3 %: between the
+two regimes measured on `bench_traits.py`'s noisy grains. Plants of 7-8 grains (SE 3.3-4.5 %, seeds 0-4): the joint
+sigma and the leaves' gave the same median volume error on average (22 % / 23 %, the joint one more variable: 18-35 %).
+One plant of 30 grains (SE 1.9-2.0 %): the joint one read 19 / 16 / 17 % against the leaves' 32 / 18 / 19 % (seeds
+0-2). At 40 grains (the most `shape.fit_shared_noise` takes) the SE is about 1.6 %."""
+
+
+def plant_noise(rows: List[Dict[str, object]], grain_clouds: List[np.ndarray]) -> Optional[PlantNoise]:
+    """The noise sigma the grains' ellipsoids hold fixed: the grains' joint one, or the median of the leaves'.
 
     A grain of ~150 points jittered by its half-thickness cannot tell noise from thickness: with sigma fitted to its
     own points the Cramer-Rao bound on its log volume is a 42 % standard deviation, 22 % with sigma known
-    (shape.fit_ellipsoid_noisy). A leaf has thousands of points on a surface that is locally a quadric, so its
-    `noise_sigma` is good to a few per cent; the median over leaves keeps one wavy or mislabelled leaf from
-    setting it.
-    The noise is taken to be the same on every organ of one reconstruction.
+    (shape.fit_ellipsoid_noisy), and the volume follows sigma about 4x. Where the plant has enough noisy grains their
+    joint sigma (`shape.fit_shared_noise`) is their own noise, and it is taken when its standard error is at most
+    SHARED_NOISE_MAX_SE or no leaf gave a sigma. Otherwise the leaves': a leaf has thousands of points on a surface
+    that is locally a quadric, so its `noise_sigma` is good to a few per cent (0.4-2.5 % high on the bench's leaves),
+    and the median over leaves keeps one wavy or mislabelled leaf from setting it; the noise is then taken to be the
+    same on every organ of one reconstruction. None: each grain fits its own.
     """
+    shared = fit_shared_noise(grain_clouds, ELLIPSOID_MAX_MISFIT)
     sigmas = [float(r["noise_sigma"]) for r in rows
               if organ_rule(str(r.get("label"))) == "leaf" and r.get("noise_sigma") is not None
               and np.isfinite(float(r["noise_sigma"]))]
+    if shared is not None and (shared.log_se <= SHARED_NOISE_MAX_SE or not sigmas):
+        return PlantNoise(shared.sigma, f"joint fit of {shared.n_grains} grains: {shared.sigma:.3g}, "
+                                        f"standard error {shared.log_se:.1%}")
     if not sigmas:
         return None
     sigma = float(np.median(sigmas))
@@ -141,7 +156,7 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
                 notes.append(f"ellipsoid noise sigma fitted to the grain (the plant's {plant_noise.sigma:.3g}, "
                              f"{plant_noise.source}, is below the fit's resolution)")
             else:
-                notes.append("ellipsoid noise sigma fitted to the grain (no leaf gave one)")
+                notes.append("ellipsoid noise sigma fitted to the grain (no leaf, nor enough noisy grains, gave the plant's)")
             if fit.residual <= ELLIPSOID_MAX_MISFIT:
                 out["volume"] = fit.volume
             else:
@@ -218,8 +233,8 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
                    voxel_cm: Optional[float] = None, plant_noise: Optional[PlantNoise] = None) -> Dict[str, object]:
     """One trait-table row (dict keyed by COLUMNS; missing figures are absent) for one organ's points [N, 3].
 
-    plant_noise: the reconstruction's noise measured on the plant's leaves (`plant_noise`); a grain's ellipsoid
-    holds it fixed instead of fitting it to its own few points. None: the grain fits its own.
+    plant_noise: the reconstruction's noise measured on the plant's grains or leaves (`plant_noise`); a grain's
+    ellipsoid holds it fixed instead of fitting it to its own few points. None: the grain fits its own.
     """
     rule = organ_rule(label)
     row = _Row(values={"id": int(instance_id), "label": str(label), "units": str(units)}, notes=[])
@@ -297,14 +312,15 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
                 notes_by_id: Optional[Dict[int, str]] = None) -> List[Dict[str, object]]:
     """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded), in id order.
 
-    The leaves are measured first; the median of their noise (`plant_noise`) goes to the grains' ellipsoid fits.
+    The leaves are measured first; the plant's noise (`plant_noise`: the grains' joint one, or the median of the
+    leaves') goes to the grains' ellipsoid fits.
 
     notes_by_id: the instances file's own note per target (e.g. "no points: ..."), put first in the row's note.
     """
     ids = sorted(set(int(i) for i in labels_by_id) | set(int(i) for i in np.unique(instance) if i > 0))
     label = {tid: labels_by_id.get(tid, "unknown") for tid in ids}
     leaves = [tid for tid in ids if organ_rule(label[tid]) == "leaf"]
-    # leaves first: theirs is the plant's noise
+    # leaves first: theirs is the plant's noise where its grains do not fix one
     order = leaves + [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
     rows: Dict[int, Dict[str, object]] = {}
     noise: Optional[PlantNoise] = None
@@ -312,7 +328,8 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
         for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress,
                                      file=sys.stderr)):
             if k == len(leaves):
-                noise = plant_noise(list(rows.values()))
+                grains = [finite_points(points[instance == g])[0] for g in order[k:] if organ_rule(label[g]) == "grain"]
+                noise = plant_noise(list(rows.values()), grains)
             rows[tid] = compute_traits(points[instance == tid], label[tid], units, tid, voxel_cm, noise)
             given = (notes_by_id or {}).get(tid)
             if given:
