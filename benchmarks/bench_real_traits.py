@@ -12,7 +12,8 @@ Prints:
   per folder, the methods used, and how many leaves curled tightly enough to be measured again at a finer voxel;
 - the time of the whole trait table per plant (target <= 15 s);
 - consistency: the median |relative change| of area, length and width of every such leaf at 50 % and
-  25 % random subsampling (targets 3 % and 6 %) and with 1 mm Gaussian noise per coordinate (3 %);
+  25 % random subsampling (targets 3 % and 6 %) and with 1 mm Gaussian noise per coordinate (3 %), also by the
+  leaf's size (its points), with the signed median beside it;
 - the two labellings of tomato and cucumber: organs labelled alike (point-set IoU >= 0.9) must agree
   within 5 %; organs that differ (a cucumber leaf with and without its petiole) are listed apart;
 - with `--plots DIR`: the worst leaves (points, chart mesh, flattened points) as PNGs.
@@ -59,10 +60,15 @@ def has_values(row: Dict[str, object]) -> bool:
     return all(row.get(t) is not None for t in TRAITS)
 
 
-def rel_change(a: Dict[str, object], b: Dict[str, object], trait: str) -> float:
+def rel_change(a: Dict[str, object], b: Dict[str, object], trait: str, signed: bool = False) -> float:
     if a.get(trait) is None or b.get(trait) is None:
         return np.nan
-    return abs(float(b[trait]) / float(a[trait]) - 1.0)
+    change = float(b[trait]) / float(a[trait]) - 1.0
+    return change if signed else abs(change)
+
+
+SIZE_BINS = (50, 200, 500, 1000, 3000)
+"""Leaf sizes (points of the full leaf) the consistency is also broken down by: a subsampled small leaf is what moves."""
 
 
 def coverage_and_time(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]]) -> Dict[str, Dict[int, dict]]:
@@ -107,6 +113,8 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
     rng = np.random.default_rng(seed)
     cases = {"50 % subsample": (0.5, 0.0, 0.03), "25 % subsample": (0.25, 0.0, 0.06), "1 mm noise": (1.0, NOISE_MM, 0.03)}
     changes = {c: {t: [] for t in TRAITS} for c in cases}
+    signed = {c: {t: [] for t in TRAITS} for c in cases}
+    sizes = {c: [] for c in cases}
     lost = collections.Counter()
     worst: List[Tuple[float, str, int, str]] = []
     for name, (_, pts, ids) in plants.items():
@@ -120,10 +128,12 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
                     sub = sub + rng.normal(scale=noise, size=sub.shape)
                 row = compute_traits(sub, "leaf", "mm", tid)
                 lost[case] += not has_values(row)
+                sizes[case].append(len(organ))
                 worst_here = 0.0
                 for t in TRAITS:
                     c = rel_change(full, row, t)
                     changes[case][t].append(c)
+                    signed[case][t].append(rel_change(full, row, t, signed=True))
                     worst_here = max(worst_here, c if np.isfinite(c) else np.inf)
                 worst.append((worst_here, name, tid, case))
     print("\nconsistency: median |relative change| against the full leaf (90th percentile), leaves with values")
@@ -138,6 +148,20 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
             parts.append(f"{t} {med:6.2%} ({np.percentile(c, 90):6.1%})")
         print(f"  {case:15s} n={len(changes[case]['area']):4d} lost values {lost[case]:3d}  " + "  ".join(parts)
               + f"   target <= {target:.0%}: {'met' if hit else 'MISSED'}")
+    print("  by the full leaf's points: median |change| (signed median)")
+    for case in cases:
+        n = np.asarray(sizes[case])
+        for lo, hi in zip(SIZE_BINS, SIZE_BINS[1:] + (np.inf,)):
+            inside = (n >= lo) & (n < hi)
+            if not inside.any():
+                continue
+            parts = []
+            for t in TRAITS:
+                c = np.asarray(signed[case][t])[inside]
+                c = c[np.isfinite(c)]
+                parts.append(f"{t} {np.median(np.abs(c)):6.2%} ({np.median(c):+6.2%})" if len(c) else f"{t} -")
+            print(f"    {case:15s} {lo:>5d}-{'' if hi == np.inf else int(hi) - 1:<5} n={int(inside.sum()):4d}  "
+                  + "  ".join(parts))
     return worst
 
 
