@@ -264,7 +264,8 @@ def main() -> None:
     clean = report(run(organs, np.random.default_rng(args.seed + 1), noisy=False, n_plants=args.plants),
                    f"clean surface samples ({DENSITY:.0f} pts/cm^2), {args.plants} plants")
     noisy = report(run(organs, np.random.default_rng(args.seed + 2), noisy=True, n_plants=args.plants),
-                   f"noisy: {JITTER_CM * 10:.0f} mm jitter, {DROP_FRACTION:.0%} dropped on one side, {args.plants} plants")
+                   f"noisy: {JITTER_CM * 10:.0f} mm jitter, {DROP_FRACTION:.0%} dropped on one side, "
+                   f"{args.plants} plants")
     print(f"\n  (both passes took {time.perf_counter() - t0:.1f} s)")
     print("\ndegradation (noisy - clean)")
     for name in clean:

@@ -228,7 +228,8 @@ def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> El
     along the fitted axes.
 
     sigma: the noise if known (the plant's: its grains' joint one or its leaves', `table.plant_noise`); it is then
-    held fixed, unless it is below the coarse components' spacing (a clean cloud: the mixture would be spiky between them).
+    held fixed, unless it is below the coarse components' spacing (a clean cloud: the mixture would be spiky between
+    them).
     On the bench's kind of noisy grains sigma given exactly took the median |volume error| from 27 % to 18-20 %, but
     the volume follows sigma steeply (d ln V / d ln sigma -3 to -5 at sigma = the thin semi-axis): sigma 5 % high read
     them 31 % small (signed median), 10 % low 19 % large, so a given sigma must be good to a per cent or two.
@@ -306,18 +307,20 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
     (generated rice grains, 1 mm noise).
     Grains enter only where their own first fit is an ellipsoid (moment misfit <= `max_misfit`) wider in noise than
     the fit's components are apart (a clean cloud's sigma is fitted per grain anyway). None where fewer than
-    SHARED_NOISE_MIN_GRAINS grains qualify, or none of the first SHARED_NOISE_MIN_GRAINS does (a clean cloud: its
-    grains' first fits cost 40 ms each, as their sigma runs to zero).
+    SHARED_NOISE_MIN_GRAINS grains qualify, or none of the first SHARED_NOISE_MIN_GRAINS fitted does (a clean cloud:
+    its grains' first fits cost 40 ms each, as their sigma runs to zero).
     """
     usable = []
-    for tried, cloud in enumerate(clouds):
-        if tried == SHARED_NOISE_MIN_GRAINS and not usable:
+    fitted = 0
+    for cloud in clouds:
+        if fitted == SHARED_NOISE_MIN_GRAINS and not usable:
             return None  # a clean reconstruction: no grain is wider in noise than the components are apart
         pts = np.asarray(cloud, dtype=np.float64)
         try:
             x, centre, scale, start = _normalise(pts)
         except TraitError:
             continue
+        fitted += 1
         sub = _fit_subset(x)
         theta = _maximise(_start_theta(start, np.log(0.2)), sub, _COMPONENTS, None, fix_sigma=False)
         if (np.exp(theta[12]) >= _component_spacing(theta[:9].reshape(3, 3))
@@ -325,7 +328,8 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
             usable.append((sub, scale, start, theta[12] + np.log(scale)))
     if len(usable) < SHARED_NOISE_MIN_GRAINS:
         return None
-    usable = [usable[k] for k in np.unique(np.linspace(0, len(usable) - 1, SHARED_NOISE_MAX_GRAINS).round().astype(int))]
+    evenly = np.unique(np.linspace(0, len(usable) - 1, SHARED_NOISE_MAX_GRAINS).round().astype(int))
+    usable = [usable[k] for k in evenly]
 
     def total(log_sigma: float) -> float:
         return sum(_negative_loglik(_maximise(_start_theta(start, log_sigma - np.log(scale)), x, _COMPONENTS, None,

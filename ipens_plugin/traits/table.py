@@ -156,7 +156,8 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
                 notes.append(f"ellipsoid noise sigma fitted to the grain (the plant's {plant_noise.sigma:.3g}, "
                              f"{plant_noise.source}, is below the fit's resolution)")
             else:
-                notes.append("ellipsoid noise sigma fitted to the grain (no leaf, nor enough noisy grains, gave the plant's)")
+                notes.append("ellipsoid noise sigma fitted to the grain "
+                             "(no leaf, nor enough noisy grains, gave the plant's)")
             if fit.residual <= ELLIPSOID_MAX_MISFIT:
                 out["volume"] = fit.volume
             else:
