@@ -17,7 +17,7 @@ from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
                                             project_to_local_quadrics, voxel_downsample)
-from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy
+from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy, fit_shared_noise
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
 from ipens_plugin.traits.table import compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
@@ -345,6 +345,25 @@ def test_many_grains_share_one_noise_fitted_jointly() -> None:
     # 40 grains hold sigma to a standard error of ~1.6 %; the volume follows sigma about 4x (d ln V / d ln sigma ~ -4
     # at this size), where each grain's own sigma scatters by tens of per cent
     assert joint < 0.22 < own
+
+
+def test_joint_grain_noise_reports_its_own_scatter() -> None:
+    # 12 plants of 8 grains with 1 mm jitter: the joint sigma scatters from plant to plant as its standard error says
+    rng = np.random.default_rng(32)
+    fits = []
+    for _ in range(12):
+        clouds = []
+        for _ in range(8):
+            semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
+            rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            clouds.append(area_uniform_ellipsoid(semi, 180, rng) @ rot.T + rng.normal(scale=0.1, size=(180, 3)))
+        fits.append(fit_shared_noise(clouds, max_misfit=0.2))
+    log_sigma = np.log([f.sigma for f in fits])
+    assert all(f.n_grains == 8 for f in fits)
+    assert np.exp(log_sigma.mean()) == pytest.approx(0.1, rel=0.06)  # 0.096: the maximum likelihood reads a little low
+    assert 0.5 < log_sigma.std(ddof=1) / np.mean([f.log_se for f in fits]) < 2.0
+    clean = [area_uniform_ellipsoid(np.array([0.35, 0.15, 0.1]), 180, rng) for _ in range(8)]
+    assert fit_shared_noise(clean, max_misfit=0.2) is None
 
 
 def test_few_grains_take_the_leaves_noise_or_their_joint_one() -> None:
