@@ -279,8 +279,8 @@ def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndar
 SHARED_NOISE_MIN_GRAINS = 5
 """Grains needed for a joint noise estimate; with fewer, one grain's sigma is worth little more than its own fit's."""
 SHARED_NOISE_MAX_GRAINS = 40
-"""At most this many grains (evenly by order) enter the joint estimate (its standard error ~1.6 % at 40 grains of
-~150 points)."""
+"""At most this many grains (the first to qualify, in a fixed random order) enter the joint estimate (its standard error
+~1.6 % at 40 grains of ~150 points)."""
 SHARED_NOISE_LOG_TOL = 0.003
 """The search over log sigma stops at this width (0.3 % in sigma, ~1 % in a grain's volume)."""
 SHARED_NOISE_CURVATURE_STEP = 0.05
@@ -312,10 +312,14 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
     """
     usable = []
     fitted = 0
-    for cloud in clouds:
+    # grains in an order spread over the plant, until SHARED_NOISE_MAX_GRAINS qualify: a panicle of 150 grains does
+    # not pay 150 first fits for the 40 it uses
+    for k in np.random.default_rng(0).permutation(len(clouds)):
         if fitted == SHARED_NOISE_MIN_GRAINS and not usable:
             return None  # a clean reconstruction: no grain is wider in noise than the components are apart
-        pts = np.asarray(cloud, dtype=np.float64)
+        if len(usable) == SHARED_NOISE_MAX_GRAINS:
+            break
+        pts = np.asarray(clouds[k], dtype=np.float64)
         try:
             x, centre, scale, start = _normalise(pts)
         except TraitError:
@@ -328,8 +332,6 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
             usable.append((sub, scale, start, theta[12] + np.log(scale)))
     if len(usable) < SHARED_NOISE_MIN_GRAINS:
         return None
-    evenly = np.unique(np.linspace(0, len(usable) - 1, SHARED_NOISE_MAX_GRAINS).round().astype(int))
-    usable = [usable[k] for k in evenly]
 
     def total(log_sigma: float) -> float:
         return sum(_negative_loglik(_maximise(_start_theta(start, log_sigma - np.log(scale)), x, _COMPONENTS, None,
