@@ -274,14 +274,20 @@ def test_noise_aware_ellipsoid_fit_undoes_the_jitter() -> None:
         assert alpha_solid(noisy, mean_spacing(noisy)).volume > 2 * true  # what the plain solid does with it
 
 
-def degraded_grain(rng: np.random.Generator) -> tuple:
-    """A generated rice grain at 400 points per cm^2 (~180), 1 mm jitter, 20 % dropped on one side: (points, volume)."""
+def random_grain(rng: np.random.Generator) -> tuple:
+    """A clean 7 x 3 x 2 mm rice grain (+-8 % an axis, any orientation), 400 points per cm^2: (180 points, volume)."""
     semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
     rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    pts = area_uniform_ellipsoid(semi, 180, rng) @ rot.T + rng.normal(scale=0.1, size=(180, 3))
+    return area_uniform_ellipsoid(semi, 180, rng) @ rot.T, 4 / 3 * np.pi * semi.prod()
+
+
+def degraded_grain(rng: np.random.Generator) -> tuple:
+    """A generated rice grain at 400 points per cm^2 (~180), 1 mm jitter, 20 % dropped on one side: (points, volume)."""
+    clean, volume = random_grain(rng)
+    pts = clean + rng.normal(scale=0.1, size=clean.shape)
     side = (pts - pts.mean(axis=0)) @ np.array([1.0, 0.0, 0.0]) > 0
     drop = side & (rng.random(len(pts)) < 0.2 / side.mean())
-    return pts[~drop], 4 / 3 * np.pi * semi.prod()
+    return pts[~drop], volume
 
 
 def test_small_noisy_grains_keep_their_volume_within_a_quarter() -> None:
@@ -316,12 +322,8 @@ def noisy_plant(n_grains: int, n_leaves: int, rng: np.random.Generator) -> tuple
 
     (points, instance, labels, grain volumes)."""
     leaves = [rectangle(10, 1.5, 400, rng) for _ in range(n_leaves)]
-    grains, volumes = [], []
-    for _ in range(n_grains):
-        semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
-        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-        grains.append(area_uniform_ellipsoid(semi, 180, rng) @ rot.T)
-        volumes.append(4 / 3 * np.pi * semi.prod())
+    made = [random_grain(rng) for _ in range(n_grains)]
+    grains, volumes = [g for g, _ in made], [v for _, v in made]
     clouds = [c + rng.normal(scale=0.1, size=c.shape) for c in leaves + grains]
     labels = {k + 1: "leaf" if k < n_leaves else "grain" for k in range(len(clouds))}
     instance = np.repeat(np.arange(1, len(clouds) + 1), [len(c) for c in clouds])
@@ -354,9 +356,8 @@ def test_joint_grain_noise_reports_its_own_scatter() -> None:
     for _ in range(12):
         clouds = []
         for _ in range(8):
-            semi = np.sort(np.array([0.35, 0.15, 0.1]) * rng.uniform(0.92, 1.08, size=3))[::-1]
-            rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-            clouds.append(area_uniform_ellipsoid(semi, 180, rng) @ rot.T + rng.normal(scale=0.1, size=(180, 3)))
+            clean, _ = random_grain(rng)
+            clouds.append(clean + rng.normal(scale=0.1, size=clean.shape))
         fits.append(fit_shared_noise(clouds, max_misfit=0.2))
     log_sigma = np.log([f.sigma for f in fits])
     assert all(f.n_grains == 8 for f in fits)
