@@ -112,8 +112,7 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
     """Median changes under subsampling and noise; returns (worst change, plant, id, case) per leaf."""
     rng = np.random.default_rng(seed)
     cases = {"50 % subsample": (0.5, 0.0, 0.03), "25 % subsample": (0.25, 0.0, 0.06), "1 mm noise": (1.0, NOISE_MM, 0.03)}
-    changes = {c: {t: [] for t in TRAITS} for c in cases}
-    signed = {c: {t: [] for t in TRAITS} for c in cases}
+    signed = {c: {t: [] for t in TRAITS} for c in cases}  # b / a - 1 per leaf; the medians below read |.|
     sizes = {c: [] for c in cases}
     lost = collections.Counter()
     worst: List[Tuple[float, str, int, str]] = []
@@ -131,22 +130,21 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
                 sizes[case].append(len(organ))
                 worst_here = 0.0
                 for t in TRAITS:
-                    c = rel_change(full, row, t)
-                    changes[case][t].append(c)
-                    signed[case][t].append(rel_change(full, row, t, signed=True))
-                    worst_here = max(worst_here, c if np.isfinite(c) else np.inf)
+                    c = rel_change(full, row, t, signed=True)
+                    signed[case][t].append(c)
+                    worst_here = max(worst_here, abs(c) if np.isfinite(c) else np.inf)
                 worst.append((worst_here, name, tid, case))
     print("\nconsistency: median |relative change| against the full leaf (90th percentile), leaves with values")
     for case, (_, _, target) in cases.items():
         parts = []
         hit = True
         for t in TRAITS:
-            c = np.asarray(changes[case][t])
+            c = np.abs(np.asarray(signed[case][t]))
             c = c[np.isfinite(c)]
             med = float(np.median(c)) if len(c) else np.nan
             hit &= med <= target
             parts.append(f"{t} {med:6.2%} ({np.percentile(c, 90):6.1%})")
-        print(f"  {case:15s} n={len(changes[case]['area']):4d} lost values {lost[case]:3d}  " + "  ".join(parts)
+        print(f"  {case:15s} n={len(signed[case]['area']):4d} lost values {lost[case]:3d}  " + "  ".join(parts)
               + f"   target <= {target:.0%}: {'met' if hit else 'MISSED'}")
     print("  by the full leaf's points: median |change| (signed median)")
     for case in cases:

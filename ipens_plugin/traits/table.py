@@ -323,15 +323,16 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
     leaves = [tid for tid in ids if organ_rule(label[tid]) == "leaf"]
     # leaves first: theirs is the plant's noise where its grains do not fix one
     order = leaves + [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
+    organ = {tid: points[instance == tid] for tid in order}  # the grains' are read twice: noise, then rows
     rows: Dict[int, Dict[str, object]] = {}
     noise: Optional[PlantNoise] = None
     with threadpool_limits(limits=BLAS_THREADS):
         for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress,
                                      file=sys.stderr)):
             if k == len(leaves):
-                grains = [finite_points(points[instance == g])[0] for g in order[k:] if organ_rule(label[g]) == "grain"]
+                grains = [finite_points(organ[g])[0] for g in order[k:] if organ_rule(label[g]) == "grain"]
                 noise = plant_noise(list(rows.values()), grains)
-            rows[tid] = compute_traits(points[instance == tid], label[tid], units, tid, voxel_cm, noise)
+            rows[tid] = compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise)
             given = (notes_by_id or {}).get(tid)
             if given:
                 rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
