@@ -32,6 +32,7 @@ from ipens_plugin.compat import no_lpips_download
 from ipens_plugin.datamanager import OBJECT_AABB_KEY
 from ipens_plugin.fields.box_sampling import BoxExploringProposalSampler
 from ipens_plugin.fields.distortion_loss import distortion_loss
+from ipens_plugin.fields.photo_prior import box_lattice, colour_agreement, prior_log_density
 from ipens_plugin.fields.plane_field import PlaneDensityField, PlaneField
 from ipens_plugin.formats.palette import instance_colours
 from ipens_plugin.lifting.grid import MaskGrid
@@ -69,6 +70,10 @@ class IPENSModelConfig(NerfactoModelConfig):
     target_opacity_loss_mult: float = 0.0
     """Weight of the loss that makes rays on the targets' masks opaque inside the plant's box, when the masks
     exist before training (fields/target_opacity.py; 0: none)."""
+    photo_prior_log_density: float = 0.0
+    """Log-density the box's grids start with where most views agree on a point's colour, before training
+    (fields/photo_prior.py; 0: they start at 0; 6 found wheat spikes the field had painted onto the wall, and
+    left rice worse). Needs the plane field's log-density grids."""
     mask_grid_resolution: int = 128
     """Voxels per side of the N-channel mask grid."""
     mask_score_threshold: float = 0.0
@@ -155,6 +160,25 @@ class IPENSModel(NerfactoModel):
     def _renders_masks(self) -> bool:
         """Whether eval renders add the per-target masks: the grid is filled and mask outputs are on."""
         return self.mask_outputs and not self.mask_grid.is_empty
+
+    @torch.no_grad()
+    def start_density_from_photos(self, c2w_opengl: Tensor, intrinsics_fxfycxcy: Tensor, images: Tensor) -> None:
+        """Offset the log-density grids over the box where the training views agree on a colour
+        (`photo_prior_log_density`); the share is read on the proposal grid's lattice and interpolated
+        to the field's."""
+        grids = [module.encoding.density_grid for module in (*self.proposal_networks, self.field)
+                 if getattr(getattr(module, "encoding", None), "density_grid", None) is not None]
+        if self.config.photo_prior_log_density <= 0 or not grids:
+            return
+        resolution = min(grid.shape[-1] for grid in grids)
+        lattice = box_lattice(self.object_aabb.cpu(), resolution)
+        share = colour_agreement(lattice.reshape(-1, 3), c2w_opengl.cpu(), intrinsics_fxfycxcy.cpu(), images.cpu())
+        offset = prior_log_density(share, self.config.photo_prior_log_density).view(1, 1, *lattice.shape[:3])
+        for grid in grids:
+            size = grid.shape[-3:]
+            scaled = offset if tuple(size) == tuple(offset.shape[-3:]) else torch.nn.functional.interpolate(
+                offset, size=size, mode="trilinear", align_corners=True)
+            grid.add_(scaled.to(grid.device))
 
     @torch.no_grad()
     def sample_weights(self, ray_bundle: RayBundle) -> Tuple[Tensor, Tensor]:

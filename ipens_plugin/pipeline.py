@@ -141,6 +141,19 @@ class IPENSPipeline(VanillaPipeline):
         self.datamanager.record_train_errors(outputs["rgb"])
         return outputs, losses, metrics
 
+    def start_field_from_photos(self) -> None:
+        """Before training a fresh field: its box's density starts where the training views agree on a colour
+        (`--pipeline.model.photo-prior-log-density`, fields/photo_prior.py)."""
+        if self.model.config.photo_prior_log_density <= 0:
+            return
+        dataset = self.datamanager.train_dataset
+        cameras = dataset.cameras
+        images = torch.stack([dataset[i]["image"][..., :3] for i in range(len(dataset))])
+        CONSOLE.print("[bold]IPENS[/bold]: starting the field's density where the views agree on a colour")
+        self.model.start_density_from_photos(
+            cameras.camera_to_worlds, torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1), images
+        )
+
     def make_segmenter(self) -> Segmenter:
         """The segmenter chosen by `--pipeline.segmenter`."""
         cfg = self.config

@@ -131,6 +131,8 @@ class IPENSTrainer(Trainer):
 
     def train(self) -> None:
         if not self.field_is_trained:
+            if self._start_step == 0:
+                self.pipeline.start_field_from_photos()
             if self.pipeline.segment_before_training():
                 CONSOLE.print("[bold]IPENS[/bold]: training draws part of its rays on the targets' masks")
             super().train()
