@@ -32,7 +32,8 @@ def orbit_views(n_views: int = 16, radius: float = 2.0):
 
 def test_views_agree_on_an_object_and_not_on_empty_space():
     poses, intrinsics, images = orbit_views()
-    points = torch.tensor([[0.0, 0.0, 0.0], [0.02, -0.02, 0.01], [0.35, 0.2, 0.1], [-0.3, 0.25, -0.2], [0.0, 0.0, 50.0]])
+    points = torch.tensor([[0.0, 0.0, 0.0], [0.02, -0.02, 0.01], [0.35, 0.2, 0.1], [-0.3, 0.25, -0.2],
+                           [0.0, 0.0, 50.0]])
     share = colour_agreement(points, poses, intrinsics, images, tolerance=0.06, chunk=2)
     assert share[0] > 0.9 and share[1] > 0.9
     assert share[2] < 0.3 and share[3] < 0.3
