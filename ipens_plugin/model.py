@@ -168,8 +168,10 @@ class IPENSModel(NerfactoModel):
         to the field's."""
         grids = [module.encoding.density_grid for module in (*self.proposal_networks, self.field)
                  if getattr(getattr(module, "encoding", None), "density_grid", None) is not None]
-        if self.config.photo_prior_log_density <= 0 or not grids:
-            return
+        if not grids:
+            raise ValueError("--pipeline.model.photo-prior-log-density needs the plane field's log-density grids "
+                             "(ipens-lite, or --pipeline.model.field-backend planes with "
+                             "--pipeline.model.plane-density-grid-resolution above 0)")
         resolution = min(grid.shape[-1] for grid in grids)
         lattice = box_lattice(self.object_aabb.cpu(), resolution)
         share = colour_agreement(lattice.reshape(-1, 3), c2w_opengl.cpu(), intrinsics_fxfycxcy.cpu(), images.cpu())

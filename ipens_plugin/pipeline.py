@@ -148,7 +148,10 @@ class IPENSPipeline(VanillaPipeline):
             return
         dataset = self.datamanager.train_dataset
         cameras = dataset.cameras
-        images = torch.stack([dataset[i]["image"][..., :3] for i in range(len(dataset))])
+        images = [dataset[i]["image"][..., :3] for i in range(len(dataset))]
+        if len({tuple(image.shape) for image in images}) > 1:
+            raise ValueError("--pipeline.model.photo-prior-log-density needs training images of one size")
+        images = torch.stack(images)
         CONSOLE.print("[bold]IPENS[/bold]: starting the field's density where the views agree on a colour")
         self.model.start_density_from_photos(
             cameras.camera_to_worlds, torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1), images

@@ -1,6 +1,7 @@
 """The photo prior's colour agreement on a rendered toy scene, and its lattice's axis order."""
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -99,3 +100,18 @@ def test_a_fresh_ipens_lite_field_starts_dense_on_the_plant_and_not_in_empty_spa
     assert on_organs > 1.0 and on_organs > 5 * in_empty_space  # 1.8 and 0.2 when written
     for proposal in pipeline.model.proposal_networks:
         assert float(proposal.encoding.density_grid.max()) > 3.0
+
+
+def test_a_field_without_density_grids_refuses_the_prior_with_a_clear_error(tmp_path):
+    from ipens_plugin.method_configs.ipens_methods import ipens_lite_trainer_config
+    from ipens_plugin.synth import generate_scene
+
+    scene = generate_scene(tmp_path / "scene", "rice", seed=0, frames=6, width=64, height=48)
+    config = ipens_lite_trainer_config()
+    config.pipeline.datamanager.data = scene
+    config.pipeline.model.photo_prior_log_density = 6.0
+    config.pipeline.model.plane_density_grid_resolution = 0
+    config.pipeline.model.proposal_density_grid_resolution = 0
+    pipeline = config.pipeline.setup(device="cpu", test_mode="val")
+    with pytest.raises(ValueError, match="log-density grids"):
+        pipeline.start_field_from_photos()
