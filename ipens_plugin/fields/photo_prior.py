@@ -23,8 +23,11 @@ from __future__ import annotations
 
 from typing import Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
+
+from ipens_plugin.geometry.cameras import project_points
 
 
 def colour_agreement(
@@ -37,22 +40,24 @@ def colour_agreement(
     `c2w_opengl` [F, 3, 4] (same frame as the points), `intrinsics_fxfycxcy` [F, 4] in pixels, `images`
     [F, H, W, 3] in [0, 1]; the nearest pixel is read. The median, not the mean, so that the views where
     another organ hides the point do not move the colour the others agree on."""
-    rotation, centre = c2w_opengl[:, :3, :3], c2w_opengl[:, :3, 3]
-    fx, fy, cx, cy = (intrinsics_fxfycxcy[:, k, None] for k in range(4))
     n_views, height, width = images.shape[:3]
     flat = images.reshape(n_views, -1, 3)
+    poses, intrinsics = c2w_opengl.double().numpy(), intrinsics_fxfycxcy.double().numpy()
     shares = []
     for start in range(0, len(points), chunk):
-        local = torch.einsum("fji,fnj->fni", rotation, points[None, start : start + chunk] - centre[:, None])
-        depth = -local[..., 2]
-        u = fx * local[..., 0] / depth.clamp_min(1e-9) + cx
-        v = -fy * local[..., 1] / depth.clamp_min(1e-9) + cy
-        seen = (depth > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        index = v.long().clamp(0, height - 1) * width + u.long().clamp(0, width - 1)
-        colours = torch.gather(flat, 1, index[..., None].expand(-1, -1, 3))
-        median = torch.where(seen[..., None], colours, torch.nan).nanmedian(dim=0).values
-        agrees = ((colours - median[None]).abs().amax(dim=-1) < tolerance) & seen
-        shares.append(agrees.sum(dim=0) / seen.sum(dim=0).clamp_min(1))
+        batch = points[start : start + chunk].double().numpy()
+        index = np.zeros((n_views, len(batch)), dtype=np.int64)
+        seen = np.zeros((n_views, len(batch)), dtype=bool)
+        for view in range(n_views):
+            pixels, depth = project_points(batch, poses[view], intrinsics[view])
+            x, y = pixels[:, 0], pixels[:, 1]
+            seen[view] = (depth > 0) & (x >= 0) & (x < width) & (y >= 0) & (y < height)
+            index[view] = np.where(seen[view], np.floor(y) * width + np.floor(x), 0).astype(np.int64)
+        seen_t = torch.from_numpy(seen)
+        colours = torch.gather(flat, 1, torch.from_numpy(index)[..., None].expand(-1, -1, 3))
+        median = torch.where(seen_t[..., None], colours, torch.nan).nanmedian(dim=0).values
+        agrees = ((colours - median[None]).abs().amax(dim=-1) < tolerance) & seen_t
+        shares.append(agrees.sum(dim=0) / seen_t.sum(dim=0).clamp_min(1))
     return torch.cat(shares)
 
 
