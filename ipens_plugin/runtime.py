@@ -19,6 +19,9 @@
   time, against 0.31 M and 2.9 s kept (user time the same; AMD EPYC, 2 cores); the heap
   stays ~130 MB larger.
 
+And one scoped setting, `ieee_floats`: SciPy's numerics run with the CPU's default floating-point mode, denormals
+kept, in processes whose training turned on flush-to-zero (`compat.flush_denormals`).
+
 `ns-train` imports nerfstudio and torch before it loads this plugin, too late for both, so
 `scripts/setup_env.sh` installs `ipens_runtime.pth` into the environment: Python's site module
 imports this module at every start-up, before any script (docs/cpu.md). The trial runner also
@@ -31,6 +34,8 @@ import ctypes
 import os
 import sys
 import warnings
+from contextlib import contextmanager
+from typing import Iterator, Optional
 
 THIRD_PARTY_DEPRECATIONS = (
     (FutureWarning, r"`torch\.cuda\.amp\.", r"nerfstudio\."),
@@ -69,3 +74,43 @@ def apply() -> None:
     if "torch" not in sys.modules:
         os.environ.setdefault("GOMP_SPINCOUNT", OPENMP_SPIN_COUNT)
     keep_freed_memory()
+
+
+_FE_DFL_ENV = ctypes.c_void_p(-1)
+"""glibc's FE_DFL_ENV: the default floating-point environment (round to nearest, nothing trapped, denormals kept)."""
+FENV_BYTES = 64
+"""Room for a saved fenv_t (28 bytes on x86-64: the x87 state and MXCSR; 8 on aarch64)."""
+
+
+def _libm() -> Optional[ctypes.CDLL]:
+    """glibc's maths library, where fegetenv and fesetenv live; None elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libm = ctypes.CDLL("libm.so.6")
+    except OSError:
+        return None
+    return libm if hasattr(libm, "fegetenv") and hasattr(libm, "fesetenv") else None
+
+
+@contextmanager
+def ieee_floats() -> Iterator[None]:
+    """Run the block in the CPU's default floating-point mode (denormals kept); the caller's mode comes back after.
+
+    IPENS turns on flush-to-zero for every thread of a process that imports its trainer (`compat.flush_denormals`:
+    ns-train, ns-export, ns-viewer), and SciPy's k-d tree does not work without denormals: there, building a
+    `cKDTree` of a flat leaf's points (z = 0) recursed until the stack overflowed and the process died of a
+    segmentation fault; the same build takes milliseconds with denormals kept. The trait table and the weight-free
+    growth, IPENS's SciPy stages, run inside this. The mode is per thread: it covers the calling thread and the
+    threads SciPy starts from it. Usable as a decorator. Linux (glibc) only; elsewhere it changes nothing.
+    """
+    libm = _libm()
+    saved = ctypes.create_string_buffer(FENV_BYTES)
+    if libm is None or libm.fegetenv(saved) != 0:
+        yield
+        return
+    libm.fesetenv(_FE_DFL_ENV)
+    try:
+        yield
+    finally:
+        libm.fesetenv(saved)

@@ -40,6 +40,7 @@ from tqdm import tqdm
 from ipens_plugin.formats.instances import read_labelled_cloud
 from ipens_plugin.formats.traits_csv import write_traits_csv
 from ipens_plugin.geometry.units import units_per_cm
+from ipens_plugin.runtime import ieee_floats
 from ipens_plugin.traits.leaf_surface import MESH_NOISE_VOXELS, leaf_surface, smooth_sheet
 from ipens_plugin.traits.length import Centerline, centerline, main_branch, paper_walk_length
 from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
@@ -230,6 +231,7 @@ def _walk(points: np.ndarray) -> Dict[str, float]:
     return {"length_walk": paper_walk_length(points)[0]}
 
 
+@ieee_floats()
 def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int = 0,
                    voxel_cm: Optional[float] = None, plant_noise: Optional[PlantNoise] = None) -> Dict[str, object]:
     """One trait-table row (dict keyed by COLUMNS; missing figures are absent) for one organ's points [N, 3].
@@ -308,6 +310,7 @@ OpenBLAS's 2 threads, 10.8-11.8 s of both with 1 (AMD EPYC, 2 cores, alternating
 other plants get the second core."""
 
 
+@ieee_floats()
 def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int, str], units: str,
                 voxel_cm: Optional[float] = None, progress: bool = True,
                 notes_by_id: Optional[Dict[int, str]] = None) -> List[Dict[str, object]]:

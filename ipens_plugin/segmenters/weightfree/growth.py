@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from ipens_plugin.formats.prompts import FramePrompt, PromptSet
 from ipens_plugin.geometry.voxels import voxel_average
+from ipens_plugin.runtime import ieee_floats
 from ipens_plugin.segmenters.base import FrameLabels
 from ipens_plugin.surface.frame_surface import FrameSurface
 
@@ -344,6 +345,7 @@ def photo_error(surfaces: List[FrameSurface], images: List[np.ndarray]) -> float
     return total / max(count, 1)
 
 
+@ieee_floats()
 def segment_surfaces(
     surfaces: List[FrameSurface], images: List[np.ndarray], prompts: PromptSet, config: WeightFreeConfig, units_per_cm_: float
 ) -> FrameLabels:
