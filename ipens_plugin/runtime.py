@@ -35,6 +35,7 @@ import os
 import sys
 import warnings
 from contextlib import contextmanager
+from functools import lru_cache
 from typing import Iterator, Optional
 
 THIRD_PARTY_DEPRECATIONS = (
@@ -82,8 +83,10 @@ FENV_BYTES = 64
 """Room for a saved fenv_t (28 bytes on x86-64: the x87 state and MXCSR; 8 on aarch64)."""
 
 
+@lru_cache(maxsize=1)
 def _libm() -> Optional[ctypes.CDLL]:
-    """glibc's maths library, where fegetenv and fesetenv live; None elsewhere."""
+    """glibc's maths library, where fegetenv and fesetenv live; None elsewhere. Loaded once: `ieee_floats` wraps
+    every organ's trait row."""
     if not sys.platform.startswith("linux"):
         return None
     try:
