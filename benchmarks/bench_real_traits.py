@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Dict, List, Tuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ipens_plugin.traits.preprocess import config_for
 from ipens_plugin.traits.table import compute_traits, traits_rows
@@ -164,7 +165,8 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
 
 
 def labellings(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_plant: Dict[str, Dict[int, dict]]) -> None:
-    print(f"\ntwo labellings of one plant: organs labelled alike (IoU >= {ALIKE_IOU}) must agree within 5 %")
+    print(f"\ntwo labellings of one plant: organs labelled alike (IoU >= {ALIKE_IOU}) must agree within 5 %; reach: how far"
+          " the points only one labelling gives the organ lie from those both give it (mm, and as a share of its length)")
     worst_alike = 0.0
     for a, b in LABELLINGS:
         if a not in plants or b not in plants:
@@ -184,12 +186,24 @@ def labellings(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_pl
                 continue
             ra, rb = rows_by_plant[a][int(tid)], rows_by_plant[b][match]
             diffs = [rel_change(ra, rb, t) for t in TRAITS]
+            reach_mm = labelling_reach(pa, sel, ib == match)
+            lengths = [r.get("length") for r in (ra, rb) if r.get("length") is not None]
+            reach_share = reach_mm / float(np.mean(lengths)) if lengths else np.nan
             alike = iou >= ALIKE_IOU
             if alike:
                 worst_alike = max(worst_alike, max(d if np.isfinite(d) else np.inf for d in diffs))
             print(f"  {'alike' if alike else 'differ':6s} {a} {tid:2d} ~ {b} {match:2d}  IoU {iou:.2f}  "
-                  + "  ".join(f"{t} {d:6.1%}" for t, d in zip(TRAITS, diffs)))
+                  + "  ".join(f"{t} {d:6.1%}" for t, d in zip(TRAITS, diffs))
+                  + f"  reach {reach_mm:5.2f} mm ({reach_share:.1%})")
     print(f"  worst change on organs labelled alike: {worst_alike:.1%}; target <= 5 %: {'met' if worst_alike <= 0.05 else 'MISSED'}")
+
+
+def labelling_reach(points: np.ndarray, in_a: np.ndarray, in_b: np.ndarray) -> float:
+    """Farthest distance of a point in one labelling's organ only from the points both labellings give it (0 if none)."""
+    shared, only = in_a & in_b, in_a ^ in_b
+    if not only.any() or not shared.any():
+        return 0.0
+    return float(cKDTree(points[shared]).query(points[only])[0].max())
 
 
 def plot_worst(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], worst: List[Tuple[float, str, int, str]],
