@@ -21,6 +21,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Type
 import cv2
 import numpy as np
 import torch
+from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -58,6 +59,11 @@ def channel_map(labels: np.ndarray, target_ids: Sequence[int], size_hw: Tuple[in
     return channels
 
 
+def pinhole_intrinsics(cameras: Cameras) -> Tensor:
+    """[N, 4] fx, fy, cx, cy of nerfstudio cameras, in pixels: the layout IPENS's geometry functions take."""
+    return torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1)
+
+
 class ImageReadError(OSError):
     """An image of the dataset that could not be read while caching; the message names its path."""
 
@@ -87,7 +93,7 @@ class IPENSDataManager(VanillaDataManager[PathNamingDataset]):
         cameras = self.train_dataset.cameras
         self.train_dataset.metadata[OBJECT_AABB_KEY] = common_view_box(
             cameras.camera_to_worlds,
-            torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
+            pinhole_intrinsics(cameras),
             torch.cat([cameras.width, cameras.height], dim=-1),
             self.train_dataset.scene_box.aabb,
         )

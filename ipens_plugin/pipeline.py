@@ -23,7 +23,7 @@ from torch import Tensor
 from torch.cuda.amp.grad_scaler import GradScaler
 from tqdm import tqdm
 
-from ipens_plugin.datamanager import IPENSDataManagerConfig, channel_map
+from ipens_plugin.datamanager import IPENSDataManagerConfig, channel_map, pinhole_intrinsics
 from ipens_plugin.formats.dataset import load_dataset_frames
 from ipens_plugin.formats.prompts import PromptSet, load_prompts
 from ipens_plugin.geometry.boxes import box_holding_targets
@@ -154,7 +154,7 @@ class IPENSPipeline(VanillaPipeline):
         images = torch.stack(images)
         CONSOLE.print("[bold]IPENS[/bold]: starting the field's density where the views agree on a colour")
         self.model.start_density_from_photos(
-            cameras.camera_to_worlds, torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1), images
+            cameras.camera_to_worlds, pinhole_intrinsics(cameras), images
         )
 
     def make_segmenter(self) -> Segmenter:
