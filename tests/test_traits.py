@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.synth import organs as og
@@ -17,7 +18,7 @@ from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
                                             project_to_local_quadrics, voxel_downsample)
-from ipens_plugin.traits.shape import estimate_noise, fit_ellipsoid_noisy, fit_shared_noise
+from ipens_plugin.traits.shape import ball_height_variance, estimate_noise, fit_ellipsoid_noisy, fit_shared_noise
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
 from ipens_plugin.traits.table import compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
@@ -246,8 +247,20 @@ def jittered_plane(sigma: float, rng: np.random.Generator, size: float = 10.0, d
 def test_noise_estimate_recovers_sigma_on_a_jittered_plane() -> None:
     rng = np.random.default_rng(3)
     assert estimate_noise(jittered_plane(0.0, rng)) < 1e-6
-    for sigma in (0.02, 0.1):
-        assert estimate_noise(jittered_plane(sigma, rng)) == pytest.approx(sigma, rel=0.1)
+    # 0.005: patches far wider than the jitter keep all of its variance; 0.1: the patch grows to 5 sigma and keeps 90 %
+    for sigma in (0.005, 0.02, 0.1):
+        assert estimate_noise(jittered_plane(sigma, rng, size=6.0)) == pytest.approx(sigma, rel=0.03)
+
+
+def test_ball_keeps_the_share_of_height_variance_a_monte_carlo_sheet_keeps() -> None:
+    rng = np.random.default_rng(8)
+    sheet = jittered_plane(0.0, rng, size=14.0, density=200.0)
+    sheet[:, 2] = rng.normal(size=len(sheet))  # heights N(0, 1): radii below are in sigmas
+    tree = cKDTree(sheet)
+    probes = sheet[(np.abs(sheet[:, :2] - 7.0) < 2.0).all(axis=1)][:400]
+    for radius in (3.0, 5.0):
+        kept = [np.var(sheet[i, 2]) for i in tree.query_ball_point(probes, radius)]
+        assert np.mean(kept) == pytest.approx(float(ball_height_variance(np.array(radius))), rel=0.03)
 
 
 def area_uniform_ellipsoid(semi: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -14,11 +14,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from functools import lru_cache
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 from scipy.spatial import cKDTree
+from scipy.stats import chi2
 
 from ipens_plugin.traits.volume import TraitError
 
@@ -28,13 +30,15 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
     """Noise sigma (per coordinate) of a sampled surface: the scatter of points about their local quadric.
 
     Each probe's k nearest neighbours get the least-squares height field h = quadric(x, y) in their PCA
-    frame; the residual variance is about sigma^2 (k - 6) / k (six coefficients fitted). A quadric, not a
-    plane: a plane's residual also holds the curvature, (r^2 / 8R)^2 for a patch of radius r, and r grows
-    as the sampling thins, so on real maize leaves at half their points the plane read sigma 41 % higher
-    (and the smoothing patch and mesh edge that follow sigma changed with it). A patch of radius
-    comparable to sigma cannot tell jitter from surface and under-reads, so k grows until the patch
-    radius is at least 5 sigma (at most `max_k`), checked on up to `n_probe` points. The median over
-    probes (scaled to the mean) keeps rims and creases from setting it.
+    frame; the residual sum is about sigma^2 (k - 6) (six coefficients fitted) times the share of the
+    height variance that a ball of the patch's radius keeps (`ball_height_variance`: a ball around a jittered
+    probe favours points at the probe's own height, 10 % of the variance at a radius of 5 sigma, none on a clean
+    surface). The median over probes, over that of a chi-squared variable of k - 6 degrees of freedom, keeps rims
+    and creases from setting it. A quadric, not a plane: a plane's residual also holds the curvature,
+    (r^2 / 8R)^2 for a patch of radius r, and r grows as the sampling thins, so on real maize leaves at half
+    their points the plane read sigma 41 % higher (and the smoothing patch and mesh edge that follow sigma changed
+    with it). A patch of radius comparable to sigma cannot tell jitter from surface, so k grows until the patch
+    radius is at least 5 sigma (at most `max_k`), checked on up to `n_probe` points.
     """
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 8:
@@ -57,7 +61,10 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
         coef = np.linalg.solve(gram, np.einsum("nki,nk->ni", design, h))
         residual = h - np.einsum("nki,ni->nk", design, coef)
         dof = max(k - 6, 1)
-        sigma = float(np.sqrt(np.median((residual ** 2).sum(axis=1) / dof) * NOISE_MEDIAN_TO_MEAN))
+        variance = (residual ** 2).sum(axis=1) / chi2.median(dof)
+        sigma = float(np.sqrt(np.median(variance)))
+        for _ in range(NOISE_BALL_ITERATIONS):  # the kept share depends on sigma itself
+            sigma = float(np.sqrt(np.median(variance / ball_height_variance(dist[:, -1] / max(sigma, 1e-300)))))
         radius = float(np.median(dist[:, -1]))
         if radius >= 5.0 * sigma or k >= min(max_k, len(pts)):
             break
@@ -65,10 +72,36 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
     return sigma
 
 
-NOISE_MEDIAN_TO_MEAN = 1.12
-"""Mean / median of the per-patch residual variance (over k - 6) for Gaussian jitter (measured 0.93 to 1.16 on jittered
-planes and cylinders of radius 3, 25 to 400 points per unit area, sigma 0.01 to 0.1; the larger values where the patch
-had to grow to 5 sigma; tests/test_traits.py checks the recovered sigma)."""
+NOISE_BALL_ITERATIONS = 4
+"""Fixed-point rounds of sigma through the ball's kept share (the share moves by under 0.1 % after the second on planes)."""
+
+
+@lru_cache(maxsize=1)
+def _ball_height_table() -> Tuple[np.ndarray, np.ndarray]:
+    """(log radius / sigma, kept share of the height variance) on a grid from 1 to 200, by quadrature."""
+    radii = np.geomspace(1.0, 200.0, 120)
+    probe = np.linspace(-6.0, 6.0, 241)[:, None]
+    height = np.linspace(-8.0, 8.0, 641)[None, :]
+    probe_weight = np.exp(-0.5 * probe[:, 0] ** 2)
+    probe_weight /= probe_weight.sum()
+    share = []
+    for radius in radii:
+        w = np.exp(-0.5 * height ** 2) * np.clip(radius ** 2 - (height - probe) ** 2, 0.0, None)
+        w /= w.sum(axis=1, keepdims=True)
+        mean = (w * height).sum(axis=1)
+        share.append(float(probe_weight @ ((w * height ** 2).sum(axis=1) - mean ** 2)))
+    return np.log(radii), np.asarray(share)
+
+
+def ball_height_variance(radius_over_sigma: np.ndarray) -> np.ndarray:
+    """Share of a surface's height variance sigma^2 that the points of a ball of this radius / sigma around one of them keep.
+
+    On a flat sheet sampled evenly with N(0, sigma^2) heights, a ball of radius R around a point at height e holds
+    heights z in proportion to phi(z / sigma) (R^2 - (z - e)^2), its cross-section at z: their variance about their mean,
+    averaged over e, is sigma^2 times this share (0.70 at R = 3 sigma, 0.90 at 5, 0.98 at 10, 1 on a clean sheet).
+    """
+    log_radii, share = _ball_height_table()
+    return np.interp(np.log(np.clip(radius_over_sigma, 1.0, 200.0)), log_radii, share)
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:

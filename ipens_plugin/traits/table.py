@@ -91,7 +91,7 @@ def plant_noise(rows: List[Dict[str, object]], grain_clouds: List[np.ndarray]) -
     (shape.fit_ellipsoid_noisy), and the volume follows sigma about 4x. Where the plant has enough noisy grains their
     joint sigma (`shape.fit_shared_noise`) is their own noise, and it is taken when its standard error is at most
     SHARED_NOISE_MAX_SE or no leaf gave a sigma. Otherwise the leaves': a leaf has thousands of points on a surface
-    that is locally a quadric, so its `noise_sigma` is good to a few per cent (0.4-2.5 % high on the bench's leaves),
+    that is locally a quadric, so its `noise_sigma` is good to a per cent or two (the bench's plants 0.3-2 % high),
     and the median over leaves keeps one wavy or mislabelled leaf from setting it; the noise is then taken to be the
     same on every organ of one reconstruction. None: each grain fits its own.
     """
