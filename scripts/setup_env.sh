@@ -47,8 +47,9 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$wanted" ]; then
   # Every other package at its locked version (bash scripts/lock_env.sh regenerates the lock),
   # so pip's resolver has nothing to search; the torch installed above satisfies them.
   pip_install -r requirements/lock.txt
-  # IPENS itself, not in the lock; built with the locked setuptools.
-  pip_install --no-deps --no-build-isolation -e .
+  # IPENS itself, not in the lock; built with the locked setuptools, whose editable build warns at length
+  # (BuildBackendWarning: a folder named like the package may shadow it) on every install: silenced here only.
+  PYTHONWARNINGS=ignore pip_install --no-deps --no-build-isolation -e .
   # The .pyc files pip skipped (imports cannot be relied on to write them: PYTHONDONTWRITEBYTECODE
   # is common). Some packages ship files that are not meant to compile, hence -qq and || true.
   .venv/bin/python -m compileall -qq -j 0 .venv/lib >/dev/null || true
