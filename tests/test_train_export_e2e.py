@@ -177,6 +177,7 @@ import numpy as np
 from nerfstudio.utils.eval_utils import eval_setup
 from ipens_plugin.compat import allow_nerfstudio_checkpoints
 from ipens_plugin.surface.export import collect_instance_points
+from ipens_plugin.surface.view_votes import ViewMasks
 
 allow_nerfstudio_checkpoints()
 _, pipeline, _, _ = eval_setup(__import__("pathlib").Path(sys.argv[1]), test_mode="test")
@@ -184,12 +185,16 @@ grid = pipeline.model.mask_grid
 masks = pipeline.view_masks()
 by_views = collect_instance_points(pipeline.views, grid, stride=2, view_masks=masks)
 by_grid = collect_instance_points(pipeline.views, grid, stride=2)
+first = grid.target_ids[0]
+everywhere = ViewMasks({i: np.ones_like(m) for i, m in masks.frame_channels.items()}, masks.lambdas)  # channel 1
+by_everywhere = collect_instance_points(pipeline.views, grid, stride=2, view_masks=everywhere)
 print(json.dumps({
     "grid_targets": grid.target_ids,
     "frames": sorted(int(i) for i in masks.frame_channels),
     "lambdas": [float(v) for v in masks.lambdas],
     "same_points": bool(np.array_equal(by_views.points, by_grid.points)),
-    "relabelled": float((by_views.instance != by_grid.instance).mean()),
+    "first_by_grid": int((by_grid.instance == first).sum()),
+    "first_by_everywhere": int((by_everywhere.instance == first).sum()),
 }))
 """
 
@@ -205,7 +210,10 @@ def test_export_reads_back_the_lifted_masks_and_votes_with_them(trained):
     assert check["frames"] == list(range(12))
     assert len(check["lambdas"]) == len(check["grid_targets"]) > 0
     assert check["same_points"]
-    assert check["relabelled"] > 0  # the views' vote is what labels them, not the grid
+    # the views' vote is what labels them, not the grid: masks that show the first target on every pixel give it the
+    # points its rays reached, which the grid of this 300-step field labels hardly at all (its own masks may agree with
+    # the grid everywhere, so they cannot show it)
+    assert check["first_by_everywhere"] >= max(10, 2 * check["first_by_grid"]), check
 
 
 def test_weightfree_segmenter_renders_inside_the_plants_box(trained):

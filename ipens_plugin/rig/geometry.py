@@ -40,10 +40,14 @@ def c2w_gl_to_w2c_cv(c2w_gl: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
-    """Angle in degrees of the relative rotation r_a^T r_b, for [..., 3, 3] stacks."""
+    """Angle in degrees of the relative rotation r_a^T r_b, for [..., 3, 3] stacks.
+
+    atan2 of the sine (half the norm of the antisymmetric part's axis vector) and the cosine ((trace - 1) / 2):
+    arccos of the cosine alone cannot tell angles under ~1e-6 deg from one rounding step of the trace."""
     rel = np.swapaxes(r_a, -1, -2) @ r_b
     cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    axis = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0], rel[..., 1, 0] - rel[..., 0, 1]], -1)
+    return np.degrees(np.arctan2(np.linalg.norm(axis, axis=-1) / 2.0, cos))
 
 
 @dataclass(frozen=True)
