@@ -18,7 +18,7 @@ from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
                                             project_to_local_quadrics, voxel_downsample)
-from ipens_plugin.traits.shape import ball_height_variance, estimate_noise, fit_ellipsoid_noisy, fit_shared_noise
+from ipens_plugin.traits.shape import ball_height_share, estimate_noise, fit_ellipsoid_noisy, fit_shared_noise
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
 from ipens_plugin.traits.table import compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
@@ -260,7 +260,7 @@ def test_ball_keeps_the_share_of_height_variance_a_monte_carlo_sheet_keeps() -> 
     probes = sheet[(np.abs(sheet[:, :2] - 7.0) < 2.0).all(axis=1)][:400]
     for radius in (3.0, 5.0):
         kept = [np.var(sheet[i, 2]) for i in tree.query_ball_point(probes, radius)]
-        assert np.mean(kept) == pytest.approx(float(ball_height_variance(np.array(radius))), rel=0.03)
+        assert np.mean(kept) == pytest.approx(float(ball_height_share(np.array(radius))), rel=0.03)
 
 
 def area_uniform_ellipsoid(semi: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -31,7 +31,7 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
 
     Each probe's k nearest neighbours get the least-squares height field h = quadric(x, y) in their PCA
     frame; the residual sum is about sigma^2 (k - 6) (six coefficients fitted) times the share of the
-    height variance that a ball of the patch's radius keeps (`ball_height_variance`: a ball around a jittered
+    height variance that a ball of the patch's radius keeps (`ball_height_share`: a ball around a jittered
     probe favours points at the probe's own height, 10 % of the variance at a radius of 5 sigma, none on a clean
     surface). The median over probes, over that of a chi-squared variable of k - 6 degrees of freedom, keeps rims
     and creases from setting it. A quadric, not a plane: a plane's residual also holds the curvature,
@@ -64,7 +64,7 @@ def estimate_noise(points: np.ndarray, k: int = 30, max_k: int = 400, n_probe: i
         variance = (residual ** 2).sum(axis=1) / chi2.median(dof)
         sigma = float(np.sqrt(np.median(variance)))
         for _ in range(NOISE_BALL_ITERATIONS):  # the kept share depends on sigma itself
-            sigma = float(np.sqrt(np.median(variance / ball_height_variance(dist[:, -1] / max(sigma, 1e-300)))))
+            sigma = float(np.sqrt(np.median(variance / ball_height_share(dist[:, -1] / max(sigma, 1e-300)))))
         radius = float(np.median(dist[:, -1]))
         if radius >= 5.0 * sigma or k >= min(max_k, len(pts)):
             break
@@ -93,7 +93,7 @@ def _ball_height_table() -> Tuple[np.ndarray, np.ndarray]:
     return np.log(radii), np.asarray(share)
 
 
-def ball_height_variance(radius_over_sigma: np.ndarray) -> np.ndarray:
+def ball_height_share(radius_over_sigma: np.ndarray) -> np.ndarray:
     """Share of a surface's height variance sigma^2 that the points of a ball of this radius / sigma around one of them keep.
 
     On a flat sheet sampled evenly with N(0, sigma^2) heights, a ball of radius R around a point at height e holds
