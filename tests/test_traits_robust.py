@@ -10,7 +10,7 @@ import pytest
 
 from ipens_plugin.formats.instances import write_instances
 from ipens_plugin.formats.traits_csv import read_traits_csv
-from ipens_plugin.traits.leaf import midrib_chart, robust_section_widths, side_extent
+from ipens_plugin.traits.leaf import midrib_chart, robust_section_widths, sample_quantile_level, side_extent
 from ipens_plugin.traits import leaf_surface as surface
 from ipens_plugin.traits.leaf_surface import leaf_surface, slab_estimates, smooth_sheet
 from ipens_plugin.traits.length import centerline
@@ -61,12 +61,15 @@ def test_one_sided_sampling_does_not_narrow_the_slab_width() -> None:
 
 
 def test_interior_hole_does_not_widen_the_slab_width() -> None:
-    # the inner half of the blade missing over its middle half: the variance width read 1.59 there (+32 %)
+    # the inner half of the blade missing over its middle half: the variance width read 1.59 there (+32 %); a holed
+    # slab's sides are uniform on [0.3, 0.6], whose 0.9 quantile reads 0.633 (+5.5 %), and the widest of ten such
+    # slabs adds their scatter
     rng = np.random.default_rng(11)
     pts = strip(20.0, 1.2, 9600, rng)[:, :2]
     holed = pts[~((np.abs(pts[:, 1]) < 0.3) & (pts[:, 0] > 5.0) & (pts[:, 0] < 15.0))]
     widths, areas, _ = robust_section_widths(holed, holed, 0.0, n_sections=20)
-    assert widths.max() < 1.2 * 1.08
+    assert np.median(widths[5:15]) < 1.2 * 1.07
+    assert widths.max() < 1.2 * 1.1
     assert areas.sum() == pytest.approx(24.0, rel=0.06)
 
 
@@ -101,7 +104,8 @@ def test_width_over_shifted_grids_moves_less_when_the_leaf_is_halved(monkeypatch
                       for _ in range(6)]
         changes[phases] = float(np.median(moved))
         assert abs(np.median(errors)) < 0.04
-    assert changes[surface.WIDTH_PHASES] < 0.9 * changes[1]
+    # one grid 1.35 %, four 1.23 % (1.37 / 1.08 % when every side was read at the level 0.9, not its sample's)
+    assert changes[surface.WIDTH_PHASES] < 0.95 * changes[1]
 
 
 def test_noisy_tapering_blade_area_is_not_read_large() -> None:
@@ -128,6 +132,39 @@ def test_side_extent_takes_the_noise_blur_out_of_the_rim() -> None:
         assert float(side_extent(np.quantile(d, 0.9), 0.9, sigma)) == pytest.approx(1.0, rel=0.01)
         if sigma >= 0.3:
             assert raw > 1.05  # the uncorrected quantile grows with the noise
+
+
+@pytest.mark.parametrize("n", [2, 7, 15, 60])
+def test_sample_quantile_sits_at_its_order_statistics_level(n: int) -> None:
+    # 20 000 draws of n uniform distances on [0, 1]: the mean of their 0.9 quantile is the level, not 0.9
+    d = np.random.default_rng(n).random((20000, n))
+    mean = float(np.quantile(d, 0.9, axis=1).mean())
+    assert mean == pytest.approx(float(sample_quantile_level(0.9, n)), abs=0.003)
+    if n <= 15:
+        assert mean < 0.9 * 0.95  # read as sitting at 0.9, such a side comes out 5 % or more short
+
+
+def test_sparse_slabs_read_the_strip_width_on_average() -> None:
+    # 30 points a slab (15 a side): read at q = 0.9, these slabs came out 5 % narrow on average
+    rng = np.random.default_rng(31)
+    widths = []
+    for _ in range(40):
+        pts = strip(10.0, 1.0, 300, rng)[:, :2]
+        w, _, _ = robust_section_widths(pts, pts, 0.0, n_sections=10, min_points=6)
+        widths.append(w[w > 0])
+    assert float(np.mean(np.concatenate(widths))) == pytest.approx(1.0, abs=0.015)
+
+
+def test_noisy_sparse_side_is_read_at_its_sample_size() -> None:
+    # sides of 15 points, sigma a sixth of the extent: read at their order statistic's mean level alone they came out
+    # 2.3 % wide (the noise bends the density near the rim: the second-order term)
+    rng = np.random.default_rng(42)
+    estimates = []
+    for _ in range(2000):
+        x = rng.uniform(-0.6, 0.6, 30) + rng.normal(scale=0.1, size=30)
+        d = x[x >= 0]
+        estimates.append(float(side_extent(np.quantile(d, 0.9), 0.9, 0.1, far=np.array(0.6), sizes=np.array(len(d)))))
+    assert float(np.mean(estimates)) / 0.6 == pytest.approx(1.0, abs=0.01)
 
 
 def test_noise_estimate_does_not_grow_when_a_curved_sheet_is_thinned() -> None:

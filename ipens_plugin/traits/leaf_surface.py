@@ -108,7 +108,8 @@ def slab_estimates(flat: np.ndarray, axis_uv: np.ndarray, sigma: float) -> Sheet
                                    phase=k / WIDTH_PHASES)[0] for k in range(WIDTH_PHASES)]
     n_area = int(np.clip(n // AREA_SLAB_POINTS, 3, 50))
     min_area = int(np.clip(n // (2 * n_area), MIN_SLAB_MIN_POINTS, MAX_SLAB_MIN_POINTS))
-    _, areas, _ = robust_section_widths(flat, axis_uv, sigma, n_sections=n_area, min_points=min_area)
+    _, areas, _ = robust_section_widths(flat, axis_uv, sigma, n_sections=n_area, min_points=min_area,
+                                        sample_levels=False)  # why: robust_section_widths
     measured = [widths for widths in grids if widths.max() > 0]  # a shifted grid can leave every slab short
     if not measured or areas.sum() <= 0:
         raise TraitError("degenerate shape (flattened leaf has no width)")
