@@ -341,7 +341,9 @@ def side_extent(d_q: np.ndarray, q: float, sigma: float, far: Optional[np.ndarra
     with sigma a sixth of its extent read 2.3 % wide on average.
     """
     d_q = np.asarray(d_q, dtype=np.float64)
-    level = q if sizes is None else sample_quantile_level(q, np.maximum(sizes, 2))
+    if sizes is not None:
+        sizes = np.maximum(np.asarray(sizes, dtype=np.float64), 2.0)  # a quantile needs two points
+    level = q if sizes is None else sample_quantile_level(q, sizes)
     if sigma <= 0:
         return d_q / level
     f = np.full_like(d_q, FAR_AWAY_SIGMAS * sigma) if far is None else np.asarray(far, dtype=np.float64)
@@ -379,9 +381,8 @@ def _order_statistic_excess(x: np.ndarray, extent: np.ndarray, far: np.ndarray, 
     mass = ndtr(a) - ndtr(b)
     bend = (np.exp(-0.5 * a * a) - np.exp(-0.5 * b * b)) / np.sqrt(2.0 * np.pi)
     z = sigma * (_smeared_tail(extent / sigma) - _smeared_tail(-far / sigma))
-    n = np.maximum(np.asarray(sizes, dtype=np.float64), 2.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        excess = level * (1.0 - level) / (2.0 * (n + 2.0)) * bend * z * z / (sigma * mass ** 3)
+        excess = level * (1.0 - level) / (2.0 * (sizes + 2.0)) * bend * z * z / (sigma * mass ** 3)
     return np.where(mass > 0, excess, 0.0)
 
 
