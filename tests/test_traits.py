@@ -18,7 +18,8 @@ from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
                                             project_to_local_quadrics, voxel_downsample)
-from ipens_plugin.traits.shape import ball_height_share, estimate_noise, fit_ellipsoid_noisy, fit_shared_noise
+from ipens_plugin.traits.shape import (ShapePrior, _prior_penalty, ball_height_share, estimate_noise, fit_ellipsoid_noisy,
+                                       fit_plant_grains, fit_shared_noise)
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
 from ipens_plugin.traits.table import compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
@@ -378,6 +379,60 @@ def test_joint_grain_noise_reports_its_own_scatter() -> None:
     assert 0.5 < log_sigma.std(ddof=1) / np.mean([f.log_se for f in fits]) < 2.0
     clean = [area_uniform_ellipsoid(np.array([0.35, 0.15, 0.1]), 180, rng) for _ in range(8)]
     assert fit_shared_noise(clean, max_misfit=0.2) is None
+
+
+def test_shape_prior_gradient_matches_finite_differences() -> None:
+    rng = np.random.default_rng(40)
+    theta = np.concatenate([(np.diag([1.0, 0.45, 0.3]) @ np.linalg.qr(rng.normal(size=(3, 3)))[0]).ravel(),
+                            rng.normal(size=3), [np.log(0.3)]])
+    prior = ShapePrior(np.log([0.5, 0.25]), 0.2)
+    value, grad = _prior_penalty(theta, prior)
+    s = np.linalg.svd(theta[:9].reshape(3, 3), compute_uv=False)
+    assert value == pytest.approx(0.5 * (((np.log(s[1:] / s[0]) - prior.log_ratios) / 0.2) ** 2).sum())
+    step = 1e-6
+    numeric = [(_prior_penalty(theta + step * e, prior)[0] - _prior_penalty(theta - step * e, prior)[0]) / (2 * step)
+               for e in np.eye(len(theta))]
+    assert grad == pytest.approx(numeric, abs=1e-6)
+
+
+def test_a_plants_noisy_grains_fitted_together_keep_their_volumes_better_than_alone() -> None:
+    # grains 2 mm thick under 1 mm noise: alone, one in five collapses its thin axis (the skewed likelihood); fitted
+    # with their plant's mean shape as a prior, those come back and every grain keeps its own size
+    rng = np.random.default_rng(41)
+    own, pooled, long_axis = [], [], []
+    for _ in range(4):
+        made = [degraded_grain(rng) for _ in range(8)]
+        clouds, volumes = [c for c, _ in made], np.array([v for _, v in made])
+        alone = [fit_ellipsoid_noisy(c, sigma=0.1) for c in clouds]
+        together = fit_plant_grains(clouds, 0.1, max_misfit=0.2)
+        assert sum(f.pooled_with > 0 for f in together) >= 5
+        for a, t, v in zip(alone, together, volumes):
+            if t.pooled_with:
+                own.append(np.log(a.volume / v))
+                pooled.append(np.log(t.volume / v))
+                long_axis.append(t.semi_axes[0] / a.semi_axes[0])
+            else:
+                assert t.volume == pytest.approx(a.volume, rel=1e-9)  # not pooled: its own fit, unchanged
+    own, pooled = np.array(own), np.array(pooled)
+    assert np.median(np.abs(np.expm1(pooled))) < 0.85 * np.median(np.abs(np.expm1(own)))
+    assert abs(pooled.mean()) < 0.7 * abs(own.mean())
+    assert np.median(np.abs(np.log(long_axis))) < 0.05  # the size is each grain's own
+    # a grain of another shape keeps it where its points show it: a round one among seven rice grains
+    semi = np.array([0.22, 0.2, 0.17])
+    odd = area_uniform_ellipsoid(semi, 2000, rng) + rng.normal(scale=0.1, size=(2000, 3))
+    together = fit_plant_grains([degraded_grain(rng)[0] for _ in range(7)] + [odd], 0.1, max_misfit=0.2)[-1]
+    assert together.pooled_with == 8
+    assert together.semi_axes == pytest.approx(fit_ellipsoid_noisy(odd, sigma=0.1).semi_axes, rel=0.05)
+
+
+def test_grains_are_not_pooled_without_the_plants_noise_or_enough_of_them() -> None:
+    rng = np.random.default_rng(42)
+    clouds = [degraded_grain(rng)[0] for _ in range(6)]
+    assert all(f.pooled_with == 0 for f in fit_plant_grains(clouds[:4], 0.1, max_misfit=0.2))  # fewer than 5
+    assert all(f.pooled_with == 0 and not f.sigma_given for f in fit_plant_grains(clouds, None, max_misfit=0.2))
+    clean = [random_grain(rng)[0] for _ in range(6)]  # sigma below the fit's resolution: each fits its own
+    assert all(f.pooled_with == 0 for f in fit_plant_grains(clean, 1e-4, max_misfit=0.2))
+    assert fit_plant_grains([clouds[0][:10]] + clouds[1:], 0.1, max_misfit=0.2)[0] is None  # too few for a fit
 
 
 def test_few_grains_take_the_leaves_noise_or_their_joint_one() -> None:

@@ -9,13 +9,16 @@
   median |volume error| on noisy generated grains (numbers in its docstring).
 - `fit_shared_noise`: the one sigma several grains of a reconstruction share, from their summed profile likelihood,
   with its standard error.
+- `fit_plant_grains`: the ellipsoids of a plant's grains under the plant's sigma, their axis ratios drawn towards the
+  plant's mean shape (a hierarchical prior): one noisy grain cannot tell its thickness from the noise, its plant's
+  grains together can.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
@@ -155,6 +158,8 @@ class EllipsoidFit:
     """RMS relative misfit of the 2nd and 4th moments along the axes (~0 for an ellipsoid surface plus Gaussian noise)."""
     sigma_given: bool = False
     """True where `sigma` is the caller's (held fixed), False where the fit estimated it."""
+    pooled_with: int = 0
+    """Grains whose mean axis ratios the fit's shape prior is centred on (`fit_plant_grains`); 0: no prior."""
 
     @property
     def volume(self) -> float:
@@ -217,15 +222,51 @@ def _negative_loglik(theta: np.ndarray, x: np.ndarray, u: np.ndarray, idx: Optio
     return -loglik, -np.concatenate([grad_a.ravel(), grad_t, [grad_s]])
 
 
+@dataclass(frozen=True)
+class ShapePrior:
+    """A Gaussian prior on an ellipsoid's log axis ratios (log(b / a), log(c / a)), a >= b >= c its semi-axes."""
+
+    log_ratios: np.ndarray
+    """[2] the prior's mean."""
+    sd: float
+    """Its standard deviation on each ratio's log."""
+
+
+def _log_ratios(affine: np.ndarray) -> np.ndarray:
+    s = np.linalg.svd(affine, compute_uv=False)
+    return np.log(s[1:]) - np.log(s[0])
+
+
+def _prior_penalty(theta: np.ndarray, prior: ShapePrior) -> Tuple[float, np.ndarray]:
+    """Negative log prior (up to a constant) of theta's axis ratios, and its gradient in theta.
+
+    The semi-axes are A's singular values, d s_i / dA = u_i v_i^T, so the gradient needs no more than A's SVD."""
+    u, s, vt = np.linalg.svd(theta[:9].reshape(3, 3))
+    z = (np.log(s[1:]) - np.log(s[0]) - prior.log_ratios) / prior.sd
+    d_log_s = np.array([-z.sum(), z[0], z[1]]) / prior.sd
+    grad = np.zeros_like(theta)
+    grad[:9] = np.einsum("i,ji,ik->jk", d_log_s / s, u, vt).ravel()
+    return 0.5 * float(z @ z), grad
+
+
 def _maximise(theta: np.ndarray, x: np.ndarray, u: np.ndarray, idx: Optional[np.ndarray],
-              fix_sigma: bool) -> np.ndarray:
-    """theta that maximises the likelihood from `theta`; with fix_sigma its log sigma (theta[12]) stays as given."""
+              fix_sigma: bool, prior: Optional[ShapePrior] = None) -> np.ndarray:
+    """theta that maximises the likelihood (times `prior`, if given) from `theta`; with fix_sigma its log sigma
+    (theta[12]) stays as given."""
     options = {"maxiter": 500, "ftol": ELLIPSOID_FTOL}
+
+    def objective(full: np.ndarray):
+        value, grad = _negative_loglik(full, x, u, idx)
+        if prior is not None and np.isfinite(value):
+            penalty, penalty_grad = _prior_penalty(full, prior)
+            value, grad = value + penalty, grad + penalty_grad
+        return value, grad
+
     if not fix_sigma:
-        return minimize(_negative_loglik, theta, args=(x, u, idx), jac=True, method="L-BFGS-B", options=options).x
+        return minimize(objective, theta, jac=True, method="L-BFGS-B", options=options).x
 
     def shape_only(free: np.ndarray):
-        value, grad = _negative_loglik(np.concatenate([free, theta[12:]]), x, u, idx)
+        value, grad = objective(np.concatenate([free, theta[12:]]))
         return value, grad[:12]
 
     return np.concatenate([minimize(shape_only, theta[:12], jac=True, method="L-BFGS-B", options=options).x,
@@ -268,20 +309,30 @@ def fit_ellipsoid_noisy(points: np.ndarray, sigma: Optional[float] = None) -> El
     them 31 % small (signed median), 10 % low 19 % large, so a given sigma must be good to a per cent or two.
     """
     pts = np.asarray(points, dtype=np.float64)
+    return _ellipsoid(pts, *_own_fit(pts, sigma))
+
+
+def _own_fit(pts: np.ndarray, sigma: Optional[float]) -> Tuple[np.ndarray, float, np.ndarray, bool]:
+    """(centre, scale, theta, sigma held fixed) of `fit_ellipsoid_noisy`, theta in the normalised frame."""
     x, centre, scale, start = _normalise(pts)
     # a known sigma below the coarse components' spacing (a clean grain, measured on the moments' ellipsoid,
     # which the noise only widens) would make the mixture spiky between them: sigma is then fitted
     fixed = sigma is not None and sigma / scale >= _component_spacing(start)
-    theta = _start_theta(start, np.log(sigma / scale) if fixed else np.log(0.2))
+    return centre, scale, _fit_theta(x, _start_theta(start, np.log(sigma / scale) if fixed else np.log(0.2)), fixed), fixed
+
+
+def _fit_theta(x: np.ndarray, theta: np.ndarray, fixed: bool, prior: Optional[ShapePrior] = None) -> np.ndarray:
+    """The fit from `theta` on the normalised points `x`: on a subset, then on all of them, on finer components
+    where sigma is below the coarse ones' spacing."""
     sub = _fit_subset(x)
-    theta = _maximise(theta, sub, _COMPONENTS, None, fixed)
+    theta = _maximise(theta, sub, _COMPONENTS, None, fixed, prior)
     if np.exp(theta[12]) < _component_spacing(theta[:9].reshape(3, 3)):  # sigma below the components' spacing: they are too coarse for the surface
         fine = _FINE_COMPONENTS @ theta[:9].reshape(3, 3).T + theta[9:12]
         idx = cKDTree(fine).query(x, k=FINE_NEAREST)[1]  # kept through the refit: the surface moves by ~1 %
-        theta = _maximise(theta, x, _FINE_COMPONENTS, idx, fixed)
+        theta = _maximise(theta, x, _FINE_COMPONENTS, idx, fixed, prior)
     elif len(sub) < len(x):
-        theta = _maximise(theta, x, _COMPONENTS, None, fixed)
-    return _ellipsoid(pts, centre, scale, theta, fixed)
+        theta = _maximise(theta, x, _COMPONENTS, None, fixed, prior)
+    return theta
 
 
 def _start_theta(start: np.ndarray, log_sigma: float) -> np.ndarray:
@@ -297,7 +348,8 @@ def _fit_subset(x: np.ndarray) -> np.ndarray:
     return x[np.random.default_rng(0).choice(len(x), MAX_FIT_POINTS, replace=False)]
 
 
-def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndarray, fixed: bool) -> EllipsoidFit:
+def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndarray, fixed: bool,
+               pooled_with: int = 0) -> EllipsoidFit:
     """The fit of theta (normalised frame) back in the points' units, with its moment misfit."""
     affine, shift, sigma = theta[:9].reshape(3, 3), theta[9:12], float(np.exp(theta[12]))
     rot, semi, _ = np.linalg.svd(affine)
@@ -306,7 +358,7 @@ def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndar
     axes = rot.T  # rows, largest semi-axis first
     local = (pts - centre) @ axes.T
     return EllipsoidFit(semi_axes=semi, sigma=sigma, centre=centre, axes=axes,
-                        residual=_moment_misfit(local, semi, sigma), sigma_given=fixed)
+                        residual=_moment_misfit(local, semi, sigma), sigma_given=fixed, pooled_with=pooled_with)
 
 
 SHARED_NOISE_MIN_GRAINS = 5
@@ -378,3 +430,60 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
     curvature = (total(best.x + step) + total(best.x - step) - 2.0 * best.fun) / step ** 2
     log_se = float(1.0 / np.sqrt(curvature)) if curvature > 0 else float("inf")
     return SharedNoise(float(np.exp(best.x)), log_se, len(usable))
+
+
+SHAPE_PRIOR_SD = 0.2
+"""Standard deviation of the plant's shape prior on a grain's log axis ratios: a weak prior. Grains of one plant are
+alike (rice grains' length, width and thickness vary by ~5 % within a cultivar), so 0.2 lets a grain's own points
+move it far from its plant's shape wherever they can tell; on `bench_traits.py`'s kind of noisy grains (16 plants of
+8, 1 mm jitter, 20 % dropped on one side, sigma held at the truth) 0.1, 0.2 and 0.3 read the volumes alike (median
+|error| 13.9 / 14.0 / 13.5 % after four rounds, against 18.3 % for each grain alone)."""
+SHAPE_POOL_MIN_GRAINS = 5
+"""Grains needed for a plant's shape prior, as for a joint noise (`SHARED_NOISE_MIN_GRAINS`)."""
+SHAPE_POOL_TOL = 0.01
+"""The prior's mean is refitted until it moves less than this in log ratio (~1 %); two or three rounds."""
+SHAPE_POOL_MAX_ROUNDS = 5
+
+
+def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
+                     max_misfit: float) -> List[Optional[EllipsoidFit]]:
+    """Each grain's ellipsoid (`fit_ellipsoid_noisy` with `sigma`), its axis ratios drawn towards its plant's.
+
+    With 1 mm of noise on a grain 2 mm thick the likelihood cannot tell the grain's thickness from the noise (the
+    Cramer-Rao bound is a 22 % standard deviation of log volume with sigma known), and its maximum is skewed: one in
+    five such grains collapses its thin axis and reads half its volume or less. The grains of one plant share a
+    shape, so their axis ratios get a Gaussian prior (SHAPE_PRIOR_SD in log) centred on their mean, which is
+    estimated with them: the maximum of the grains' summed posterior, by turns (each grain's fit under the prior,
+    then the mean of their ratios; it starts from the median of their own fits). Each grain keeps its own size and
+    orientation. On `bench_traits.py`'s kind of noisy grains (16 plants of 8) it took the median |volume error| from
+    18.3 to 14.1 % with sigma held at the truth, and 22.8 to 17.8 % with it 2 % high (the mean log error -0.26 to
+    -0.12 and -0.39 to -0.21: the collapsed grains come back); what remains is the bias the plant's grains share.
+    Only grains whose sigma is held at `sigma` and whose own fit is an ellipsoid (moment misfit <= `max_misfit`)
+    enter, and only where SHAPE_POOL_MIN_GRAINS do; the others keep their own fit. None where a cloud has no fit
+    (too few points, flat).
+    """
+    fits: List[Optional[EllipsoidFit]] = []
+    pooled = []  # [index, points, normalised points, centre, scale, theta]
+    for k, cloud in enumerate(clouds):
+        pts = np.asarray(cloud, dtype=np.float64)
+        try:
+            centre, scale, theta, fixed = _own_fit(pts, sigma)
+        except TraitError:
+            fits.append(None)
+            continue
+        fits.append(_ellipsoid(pts, centre, scale, theta, fixed))
+        if fixed and fits[-1].residual <= max_misfit:
+            pooled.append([k, pts, (pts - centre) / scale, centre, scale, theta])
+    if len(pooled) < SHAPE_POOL_MIN_GRAINS:
+        return fits
+    mean = np.median([_log_ratios(g[5][:9].reshape(3, 3)) for g in pooled], axis=0)
+    for _ in range(SHAPE_POOL_MAX_ROUNDS):
+        prior = ShapePrior(mean, SHAPE_PRIOR_SD)
+        for g in pooled:
+            g[5] = _fit_theta(g[2], g[5], True, prior)
+        previous, mean = mean, np.mean([_log_ratios(g[5][:9].reshape(3, 3)) for g in pooled], axis=0)
+        if np.abs(mean - previous).max() < SHAPE_POOL_TOL:
+            break
+    for k, pts, _, centre, scale, theta in pooled:
+        fits[k] = _ellipsoid(pts, centre, scale, theta, True, pooled_with=len(pooled))
+    return fits

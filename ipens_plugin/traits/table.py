@@ -8,7 +8,8 @@ Rules (label, case-insensitive; a few synonyms accepted):
   jitter (1 mm is half a grain's thickness). In `traits_rows` the noise sigma is the plant's (`plant_noise`):
   its grains' joint one where enough grains fix it, else the median of its leaves', held fixed in the fit; the
   grain fits its own only where neither gave one or the plant's is below the fit's resolution (a clean
-  cloud). `note` says which.
+  cloud). Under the plant's noise its grains are fitted together (`shape.fit_plant_grains`): their axis ratios
+  are drawn to the plant's mean shape, each keeping its own size. `note` says which.
 - panicle (spike, ear): `volume` = the alpha-complex solid of the points after quadric MLS
   projection (`preprocess.project_to_local_quadrics`); `volume_alpha` is the solid without it.
 - grain, panicle extras: `volume_voxels` (paper), `volume_hull` (convex hull) and the surface's
@@ -46,7 +47,7 @@ from ipens_plugin.traits.length import Centerline, centerline, main_branch, pape
 from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
                                             project_to_local_quadrics)
-from ipens_plugin.traits.shape import fit_ellipsoid_noisy, fit_shared_noise
+from ipens_plugin.traits.shape import SHAPE_PRIOR_SD, EllipsoidFit, fit_ellipsoid_noisy, fit_plant_grains, fit_shared_noise
 from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
 
 
@@ -133,7 +134,8 @@ class _Row:
 
 
 def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, object], rule: str,
-           dense: np.ndarray, plant_noise: Optional[PlantNoise]) -> Dict[str, float]:
+           dense: np.ndarray, plant_noise: Optional[PlantNoise], grain_fit: Optional[EllipsoidFit] = None
+           ) -> Dict[str, float]:
     solid = alpha_solid(points, spacing)
     keep["solid"] = solid
     if solid.note:
@@ -146,20 +148,24 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
     elif rule == "grain":
         notes = [keep["note"]] if "note" in keep else []
         try:
-            fit = fit_ellipsoid_noisy(dense, plant_noise.sigma if plant_noise else None)
+            fit = grain_fit or fit_ellipsoid_noisy(dense, plant_noise.sigma if plant_noise else None)
         except TraitError as err:
             notes.append(str(err))
         else:
             out["volume_ellipsoid"], out["noise_sigma"] = fit.volume, fit.sigma
             if fit.sigma_given:
                 notes.append(f"ellipsoid noise sigma = the plant's ({plant_noise.source})")
+                if fit.pooled_with:
+                    notes.append(f"axis ratios drawn to the mean of the plant's {fit.pooled_with} grains "
+                                 f"(prior SD {SHAPE_PRIOR_SD:.0%})")
             elif plant_noise:
                 notes.append(f"ellipsoid noise sigma fitted to the grain (the plant's {plant_noise.sigma:.3g}, "
                              f"{plant_noise.source}, is below the fit's resolution)")
             else:
                 notes.append("ellipsoid noise sigma fitted to the grain "
                              "(no leaf, nor enough noisy grains, gave the plant's)")
-            if fit.residual <= ELLIPSOID_MAX_MISFIT:
+            if fit.pooled_with or fit.residual <= ELLIPSOID_MAX_MISFIT:
+                # a pooled grain passed the gate on its own fit; the plant's prior may move its moments off it
                 out["volume"] = fit.volume
             else:
                 notes.append(f"ellipsoid misfit {fit.residual:.2f}; volume = alpha solid")
@@ -233,11 +239,14 @@ def _walk(points: np.ndarray) -> Dict[str, float]:
 
 @ieee_floats()
 def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int = 0,
-                   voxel_cm: Optional[float] = None, plant_noise: Optional[PlantNoise] = None) -> Dict[str, object]:
+                   voxel_cm: Optional[float] = None, plant_noise: Optional[PlantNoise] = None,
+                   grain_fit: Optional[EllipsoidFit] = None) -> Dict[str, object]:
     """One trait-table row (dict keyed by COLUMNS; missing figures are absent) for one organ's points [N, 3].
 
     plant_noise: the reconstruction's noise measured on the plant's grains or leaves (`plant_noise`); a grain's
     ellipsoid holds it fixed instead of fitting it to its own few points. None: the grain fits its own.
+    grain_fit: a grain's ellipsoid fitted with its plant's grains (`shape.fit_plant_grains`, on these points' finite
+    ones); None: fitted here.
     """
     rule = organ_rule(label)
     row = _Row(values={"id": int(instance_id), "label": str(label), "units": str(units)}, notes=[])
@@ -271,7 +280,7 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
     if spacing <= 0:
         row.notes.append("degenerate shape (coincident points)")
     elif rule in ("grain", "panicle"):
-        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw, plant_noise))
+        row.attempt("volume", lambda: _solid(pts, spacing, config.voxel_size, keep, rule, raw, plant_noise, grain_fit))
         row.attempt("area", lambda: _solid_area(pts, keep))
     elif rule == "leaf":
         line = _midrib(pts, spacing, row)
@@ -317,7 +326,8 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
     """One row per target id (those in labels_by_id and those present in `instance`, 0 excluded), in id order.
 
     The leaves are measured first; the plant's noise (`plant_noise`: the grains' joint one, or the median of the
-    leaves') goes to the grains' ellipsoid fits.
+    leaves') goes to the grains' ellipsoid fits, which are made together (`shape.fit_plant_grains`: their axis
+    ratios drawn to the plant's mean shape).
 
     notes_by_id: the instances file's own note per target (e.g. "no points: ..."), put first in the row's note.
     """
@@ -329,13 +339,17 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
     organ = {tid: points[instance == tid] for tid in order}  # the grains' are read twice: noise, then rows
     rows: Dict[int, Dict[str, object]] = {}
     noise: Optional[PlantNoise] = None
+    grain_fits: Dict[int, Optional[EllipsoidFit]] = {}
     with threadpool_limits(limits=BLAS_THREADS):
         for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress,
                                      file=sys.stderr)):
             if k == len(leaves):
-                grains = [finite_points(organ[g])[0] for g in order[k:] if organ_rule(label[g]) == "grain"]
+                grain_ids = [g for g in order[k:] if organ_rule(label[g]) == "grain"]
+                grains = [finite_points(organ[g])[0] for g in grain_ids]
                 noise = plant_noise(list(rows.values()), grains)
-            rows[tid] = compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise)
+                grain_fits = dict(zip(grain_ids, fit_plant_grains(grains, noise.sigma if noise else None,
+                                                                  ELLIPSOID_MAX_MISFIT)))
+            rows[tid] = compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise, grain_fits.get(tid))
             given = (notes_by_id or {}).get(tid)
             if given:
                 rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
