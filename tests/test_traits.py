@@ -21,7 +21,7 @@ from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess
 from ipens_plugin.traits.shape import (ShapePrior, _prior_penalty, ball_height_share, estimate_noise, fit_ellipsoid_noisy,
                                        fit_plant_grains, fit_shared_noise)
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
-from ipens_plugin.traits.table import compute_traits, traits_rows
+from ipens_plugin.traits.table import PlantNoise, compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
 
 
@@ -379,6 +379,36 @@ def test_joint_grain_noise_reports_its_own_scatter() -> None:
     assert 0.5 < log_sigma.std(ddof=1) / np.mean([f.log_se for f in fits]) < 2.0
     clean = [area_uniform_ellipsoid(np.array([0.35, 0.15, 0.1]), 180, rng) for _ in range(8)]
     assert fit_shared_noise(clean, max_misfit=0.2) is None
+
+
+def box_surface(n: int, rng: np.random.Generator, size=(0.7, 0.3, 0.2)) -> np.ndarray:
+    """n points spread uniformly by area on a box's six faces (cm)."""
+    half = np.asarray(size) / 2
+    areas = np.repeat([half[1] * half[2], half[0] * half[2], half[0] * half[1]], 2)
+    face = rng.choice(6, n, p=areas / areas.sum())
+    pts = rng.uniform(-1, 1, size=(n, 3)) * half
+    axis = face // 2
+    pts[np.arange(n), axis] = np.where(face % 2 == 0, 1.0, -1.0) * half[axis]
+    return pts
+
+
+def test_a_grain_is_an_ellipsoid_unless_its_points_show_otherwise() -> None:
+    # 150 noisy points scatter their six moments by chance as far as a box's: a fixed 0.2 gate sent one such grain in
+    # 40 to the alpha solid, which the jitter inflates several times
+    rng = np.random.default_rng(44)
+    grains = [degraded_grain(rng) for _ in range(40)]
+    fits = [fit_ellipsoid_noisy(pts, sigma=0.1) for pts, _ in grains]
+    worst = int(np.argmax([f.residual for f in fits]))
+    assert fits[worst].residual > 0.2 and all(f.is_ellipsoid(0.2) for f in fits)
+    pts, volume = grains[worst]
+    row = compute_traits(pts, "grain", "cm", plant_noise=PlantNoise(0.1, "the test's"))
+    assert row["volume"] == row["volume_ellipsoid"] and row["volume_alpha"] > 2 * volume
+    # a clean, well-sampled box shows it is none
+    box = box_surface(2000, rng)
+    assert not fit_ellipsoid_noisy(box).is_ellipsoid(0.2)
+    row = compute_traits(box, "grain", "cm")
+    assert row["volume"] == row["volume_alpha"] == pytest.approx(0.7 * 0.3 * 0.2, rel=0.05)
+    assert "volume = alpha solid" in row["note"]
 
 
 def test_shape_prior_gradient_matches_finite_differences() -> None:

@@ -160,10 +160,34 @@ class EllipsoidFit:
     """True where `sigma` is the caller's (held fixed), False where the fit estimated it."""
     pooled_with: int = 0
     """Grains whose mean axis ratios the fit's shape prior is centred on (`fit_plant_grains`); 0: no prior."""
+    chance_misfit: float = 0.0
+    """The misfit that as many points drawn from the fitted ellipsoid itself reach by chance (`_chance_misfit`)."""
 
     @property
     def volume(self) -> float:
         return float(4.0 / 3.0 * np.pi * np.prod(self.semi_axes))
+
+    def is_ellipsoid(self, max_misfit: float) -> bool:
+        """Whether the points do not show the shape is other than an ellipsoid: misfit within `max_misfit`, or
+        within what sampling alone reaches (`chance_misfit`). 150 points with 1 mm noise reach 0.25-0.5 by chance
+        (the 6 moments of so few points scatter), where a cloud of thousands shows a box at 0.19."""
+        return self.residual <= max(max_misfit, self.chance_misfit)
+
+
+CHANCE_MISFIT_QUANTILE = 0.99
+CHANCE_MISFIT_DRAWS = 40
+"""`_chance_misfit` reads the 99th percentile of 40 samples (seeded: the same cloud reads the same)."""
+
+
+def _chance_misfit(semi: np.ndarray, sigma: float, n_points: int) -> float:
+    """The CHANCE_MISFIT_QUANTILE of the moment misfit of n_points drawn from the ellipsoid `semi` (area-uniform,
+    plus N(0, sigma^2) noise) against that ellipsoid: what sampling alone reaches, which a fitted cloud's misfit
+    (fitted to its own points, so a little lower) must exceed to show another shape."""
+    rng = np.random.default_rng(0)
+    w = np.sqrt(((_SPHERE / semi) ** 2).sum(axis=1))
+    draws = _SPHERE[rng.choice(len(_SPHERE), size=(CHANCE_MISFIT_DRAWS, n_points), p=w / w.sum())] * semi
+    draws += rng.normal(scale=sigma, size=draws.shape)
+    return float(np.quantile([_moment_misfit(d, semi, sigma) for d in draws], CHANCE_MISFIT_QUANTILE))
 
 
 def _moment_misfit(local: np.ndarray, semi: np.ndarray, sigma: float) -> float:
@@ -358,7 +382,8 @@ def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndar
     axes = rot.T  # rows, largest semi-axis first
     local = (pts - centre) @ axes.T
     return EllipsoidFit(semi_axes=semi, sigma=sigma, centre=centre, axes=axes,
-                        residual=_moment_misfit(local, semi, sigma), sigma_given=fixed, pooled_with=pooled_with)
+                        residual=_moment_misfit(local, semi, sigma), sigma_given=fixed, pooled_with=pooled_with,
+                        chance_misfit=_chance_misfit(semi, sigma, len(pts)))
 
 
 SHARED_NOISE_MIN_GRAINS = 5
@@ -390,7 +415,7 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
     grain of ~150 points cannot tell noise from thickness (its own sigma scatters so that its volume reads a median
     33 % off); several grains share one sigma, to a standard error of about 3.5 % at 8 grains and 1.8 % at 30
     (generated rice grains, 1 mm noise).
-    Grains enter only where their own first fit is an ellipsoid (moment misfit <= `max_misfit`) wider in noise than
+    Grains enter only where their own first fit is an ellipsoid (`EllipsoidFit.is_ellipsoid(max_misfit)`) wider in noise than
     the fit's components are apart (a clean cloud's sigma is fitted per grain anyway). None where fewer than
     SHARED_NOISE_MIN_GRAINS grains qualify, or none of the first SHARED_NOISE_MIN_GRAINS fitted does (a clean cloud:
     its grains' first fits cost 40 ms each, as their sigma runs to zero).
@@ -413,7 +438,7 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
         sub = _fit_subset(x)
         theta = _maximise(_start_theta(start, np.log(0.2)), sub, _COMPONENTS, None, fix_sigma=False)
         if (np.exp(theta[12]) >= _component_spacing(theta[:9].reshape(3, 3))
-                and _ellipsoid(pts, centre, scale, theta, False).residual <= max_misfit):
+                and _ellipsoid(pts, centre, scale, theta, False).is_ellipsoid(max_misfit)):
             usable.append((sub, scale, start, theta[12] + np.log(scale)))
     if len(usable) < SHARED_NOISE_MIN_GRAINS:
         return None
@@ -458,7 +483,7 @@ def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
     orientation. On `bench_traits.py`'s kind of noisy grains (16 plants of 8) it took the median |volume error| from
     18.3 to 14.1 % with sigma held at the truth, and 22.8 to 17.8 % with it 2 % high (the mean log error -0.26 to
     -0.12 and -0.39 to -0.21: the collapsed grains come back); what remains is the bias the plant's grains share.
-    Only grains whose sigma is held at `sigma` and whose own fit is an ellipsoid (moment misfit <= `max_misfit`)
+    Only grains whose sigma is held at `sigma` and whose own fit is an ellipsoid (`EllipsoidFit.is_ellipsoid`)
     enter, and only where SHAPE_POOL_MIN_GRAINS do; the others keep their own fit. None where a cloud has no fit
     (too few points, flat).
     """
@@ -472,7 +497,7 @@ def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
             fits.append(None)
             continue
         fits.append(_ellipsoid(pts, centre, scale, theta, fixed))
-        if fixed and fits[-1].residual <= max_misfit:
+        if fixed and fits[-1].is_ellipsoid(max_misfit):
             pooled.append([k, pts, (pts - centre) / scale, centre, scale, theta])
     if len(pooled) < SHAPE_POOL_MIN_GRAINS:
         return fits

@@ -3,7 +3,7 @@
 Rules (label, case-insensitive; a few synonyms accepted):
 - grain: `volume` = the maximum-likelihood ellipsoid of all finite points under isotropic noise
   (`volume_ellipsoid`, `shape.fit_ellipsoid_noisy`, with its `noise_sigma`) when its moments fit
-  within ELLIPSOID_MAX_MISFIT, else the alpha-complex solid (`volume_alpha`). A rice grain is close to an
+  within ELLIPSOID_MAX_MISFIT or chance, else the alpha-complex solid (`volume_alpha`). A rice grain is close to an
   ellipsoid, and the fit takes the noise out, while any solid around jittered points inflates by the
   jitter (1 mm is half a grain's thickness). In `traits_rows` the noise sigma is the plant's (`plant_noise`):
   its grains' joint one where enough grains fix it, else the median of its leaves', held fixed in the fit; the
@@ -61,10 +61,14 @@ SOLID_MLS_NEIGHBOURS = 40
 """Panicle points are moved onto the quadric fitted to their 40 nearest neighbours (a ~3 mm patch at the 0.5 mm
 voxel) before the alpha solid: the scatter across the surface would otherwise inflate the solid."""
 ELLIPSOID_MAX_MISFIT = 0.2
-"""A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree with the fitted model within 20 % RMS,
-else the alpha solid. Measured at the maximum-likelihood fit: single generated grains of 150 to 2000 points, clean or
-with 1 mm noise, stay under 0.17; a 7 x 3 x 2 mm box reads 0.26 to 0.42, two touching grains 0.03 to 0.26 (the fit
-takes much of such a misfit as noise, so this gate only catches clearly non-ellipsoidal clouds)."""
+"""A grain's `volume` is the noise-aware ellipsoid fit when its six moments agree with the fitted model within 20 % RMS
+or within what as many points drawn from that ellipsoid reach by chance (`EllipsoidFit.is_ellipsoid`), else the alpha
+solid. Measured at the maximum-likelihood fit: generated grains of ~150 points with 1 mm noise read up to 0.20 (one of
+30 on the bench's seed 0, whose alpha solid then read 5.4x its volume), where chance reaches 0.25-0.5; a clean 7 x 3 x
+2 mm box of 2000 points reads 0.19 against a chance 0.07 (alpha solid), of 180 points 0.15-0.20 against 0.15-0.24
+(ellipsoid, +3 to +12 %, where the alpha solid reads -5 to -8 %); two clean touching grains 0.17 against 0.13 (an
+ellipsoid to either bound). Under noise the fit takes much of a misfit as noise, so the gate only catches clearly
+non-ellipsoidal, well-sampled clouds."""
 
 @dataclass(frozen=True)
 class PlantNoise:
@@ -164,11 +168,12 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
             else:
                 notes.append("ellipsoid noise sigma fitted to the grain "
                              "(no leaf, nor enough noisy grains, gave the plant's)")
-            if fit.pooled_with or fit.residual <= ELLIPSOID_MAX_MISFIT:
+            if fit.pooled_with or fit.is_ellipsoid(ELLIPSOID_MAX_MISFIT):
                 # a pooled grain passed the gate on its own fit; the plant's prior may move its moments off it
                 out["volume"] = fit.volume
             else:
-                notes.append(f"ellipsoid misfit {fit.residual:.2f}; volume = alpha solid")
+                notes.append(f"ellipsoid misfit {fit.residual:.2f} (chance reaches {fit.chance_misfit:.2f}); "
+                             "volume = alpha solid")
         if notes:
             keep["note"] = "; ".join(notes)
     return out
