@@ -18,8 +18,8 @@ from ipens_plugin.traits.length import centerline, paper_walk_length
 from ipens_plugin.traits.meshing import check_manifold, mesh_area, sheet_alpha_mesh
 from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess, project_to_local_planes,
                                             project_to_local_quadrics, voxel_downsample)
-from ipens_plugin.traits.shape import (ShapePrior, _prior_penalty, ball_height_share, estimate_noise, fit_ellipsoid_noisy,
-                                       fit_plant_grains, fit_shared_noise)
+from ipens_plugin.traits.shape import (ShapePrior, _prior_penalty, ball_height_share, estimate_noise,
+                                       fit_ellipsoid_noisy, fit_plant_grains, fit_shared_noise)
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
 from ipens_plugin.traits.table import PlantNoise, compute_traits, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels

@@ -187,16 +187,17 @@ def _chance_misfit(semi: np.ndarray, sigma: float, n_points: int) -> float:
     w = np.sqrt(((_SPHERE / semi) ** 2).sum(axis=1))
     draws = _SPHERE[rng.choice(len(_SPHERE), size=(CHANCE_MISFIT_DRAWS, n_points), p=w / w.sum())] * semi
     draws += rng.normal(scale=sigma, size=draws.shape)
-    return float(np.quantile([_moment_misfit(d, semi, sigma) for d in draws], CHANCE_MISFIT_QUANTILE))
+    return float(np.quantile(_moment_misfits(draws, semi, sigma), CHANCE_MISFIT_QUANTILE))
 
 
-def _moment_misfit(local: np.ndarray, semi: np.ndarray, sigma: float) -> float:
-    """RMS relative misfit of the 2nd and 4th moments of `local` (points in the ellipsoid's frame) to the model's."""
+def _moment_misfits(local: np.ndarray, semi: np.ndarray, sigma: float) -> np.ndarray:
+    """RMS relative misfit of the 2nd and 4th moments of each cloud local [B, n, 3] (points in the ellipsoid's frame)
+    to the model's."""
     s2, s4 = _surface_moments(semi)
     sig2 = sigma * sigma
-    m2, m4 = (local ** 2).mean(axis=0), (local ** 4).mean(axis=0)
-    misfit = np.concatenate([(s2 + sig2) / m2 - 1.0, (s4 + 6 * sig2 * s2 + 3 * sig2 ** 2) / m4 - 1.0])
-    return float(np.sqrt(np.mean(misfit ** 2)))
+    m2, m4 = (local ** 2).mean(axis=1), (local ** 4).mean(axis=1)
+    misfit = np.concatenate([(s2 + sig2) / m2 - 1.0, (s4 + 6 * sig2 * s2 + 3 * sig2 ** 2) / m4 - 1.0], axis=1)
+    return np.sqrt(np.mean(misfit ** 2, axis=1))
 
 
 def _negative_loglik(theta: np.ndarray, x: np.ndarray, u: np.ndarray, idx: Optional[np.ndarray] = None):
@@ -342,7 +343,8 @@ def _own_fit(pts: np.ndarray, sigma: Optional[float]) -> Tuple[np.ndarray, float
     # a known sigma below the coarse components' spacing (a clean grain, measured on the moments' ellipsoid,
     # which the noise only widens) would make the mixture spiky between them: sigma is then fitted
     fixed = sigma is not None and sigma / scale >= _component_spacing(start)
-    return centre, scale, _fit_theta(x, _start_theta(start, np.log(sigma / scale) if fixed else np.log(0.2)), fixed), fixed
+    theta = _start_theta(start, np.log(sigma / scale) if fixed else np.log(0.2))
+    return centre, scale, _fit_theta(x, theta, fixed), fixed
 
 
 def _fit_theta(x: np.ndarray, theta: np.ndarray, fixed: bool, prior: Optional[ShapePrior] = None) -> np.ndarray:
@@ -382,8 +384,8 @@ def _ellipsoid(pts: np.ndarray, centre: np.ndarray, scale: float, theta: np.ndar
     axes = rot.T  # rows, largest semi-axis first
     local = (pts - centre) @ axes.T
     return EllipsoidFit(semi_axes=semi, sigma=sigma, centre=centre, axes=axes,
-                        residual=_moment_misfit(local, semi, sigma), sigma_given=fixed, pooled_with=pooled_with,
-                        chance_misfit=_chance_misfit(semi, sigma, len(pts)))
+                        residual=float(_moment_misfits(local[None], semi, sigma)[0]), sigma_given=fixed,
+                        pooled_with=pooled_with, chance_misfit=_chance_misfit(semi, sigma, len(pts)))
 
 
 SHARED_NOISE_MIN_GRAINS = 5
@@ -415,7 +417,7 @@ def fit_shared_noise(clouds: Sequence[np.ndarray], max_misfit: float) -> Optiona
     grain of ~150 points cannot tell noise from thickness (its own sigma scatters so that its volume reads a median
     33 % off); several grains share one sigma, to a standard error of about 3.5 % at 8 grains and 1.8 % at 30
     (generated rice grains, 1 mm noise).
-    Grains enter only where their own first fit is an ellipsoid (`EllipsoidFit.is_ellipsoid(max_misfit)`) wider in noise than
+    Grains enter only where their own first fit is an ellipsoid (`EllipsoidFit.is_ellipsoid`) wider in noise than
     the fit's components are apart (a clean cloud's sigma is fitted per grain anyway). None where fewer than
     SHARED_NOISE_MIN_GRAINS grains qualify, or none of the first SHARED_NOISE_MIN_GRAINS fitted does (a clean cloud:
     its grains' first fits cost 40 ms each, as their sigma runs to zero).

@@ -47,7 +47,8 @@ from ipens_plugin.traits.length import Centerline, centerline, main_branch, pape
 from ipens_plugin.traits.meshing import loop_subdivide, mesh_area
 from ipens_plugin.traits.preprocess import (config_for, finite_points, mean_spacing, preprocess,
                                             project_to_local_quadrics)
-from ipens_plugin.traits.shape import SHAPE_PRIOR_SD, EllipsoidFit, fit_ellipsoid_noisy, fit_plant_grains, fit_shared_noise
+from ipens_plugin.traits.shape import (SHAPE_PRIOR_SD, EllipsoidFit, fit_ellipsoid_noisy, fit_plant_grains,
+                                       fit_shared_noise)
 from ipens_plugin.traits.volume import TraitError, alpha_solid, convex_hull_volume, volume_voxels
 
 
