@@ -478,7 +478,8 @@ def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
 
     With 1 mm of noise on a grain 2 mm thick the likelihood cannot tell the grain's thickness from the noise (the
     Cramer-Rao bound is a 22 % standard deviation of log volume with sigma known), and its maximum is skewed: one in
-    five such grains collapses its thin axis and reads half its volume or less. The grains of one plant share a
+    seven such grains collapses its thin axis and reads 40 % small or worse (19 of 128 at sigma exact; 5 of them when
+    fitted together). The grains of one plant share a
     shape, so their axis ratios get a Gaussian prior (SHAPE_PRIOR_SD in log) centred on their mean, which is
     estimated with them: the maximum of the grains' summed posterior, by turns (each grain's fit under the prior,
     then the mean of their ratios; it starts from the median of their own fits). Each grain keeps its own size and
