@@ -355,6 +355,7 @@ def test_many_grains_share_one_noise_fitted_jointly() -> None:
     assert shared == pytest.approx(0.1, rel=0.05) and shared != pytest.approx(leaf_sigma, rel=1e-6)
     for row in rows[2:]:
         assert row["noise_sigma"] == pytest.approx(shared, rel=1e-9) and "joint fit of 40 grains" in row["note"]
+        assert "axis ratios drawn to the mean of the plant's 40 grains" in row["note"]
     joint = np.median([abs(r["volume"] / v - 1.0) for r, v in zip(rows[2:], volumes)])
     grains = [points[instance == k + 3] for k in range(40)]
     own = np.median([abs(compute_traits(c, "grain", "cm")["volume"] / v - 1.0) for c, v in zip(grains, volumes)])
