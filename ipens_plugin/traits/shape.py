@@ -170,8 +170,9 @@ class EllipsoidFit:
     def is_ellipsoid(self, max_misfit: float) -> bool:
         """Whether the points do not show the shape is other than an ellipsoid: misfit within `max_misfit`, or
         within what sampling alone reaches (`chance_misfit`). 150 points with 1 mm noise reach 0.25-0.5 by chance
-        (the 6 moments of so few points scatter), where a cloud of thousands shows a box at 0.19."""
-        return self.residual <= max(max_misfit, self.chance_misfit)
+        (the 6 moments of so few points scatter), where a cloud of thousands shows a box at 0.19. A pooled fit
+        passed this on its own fit (`fit_plant_grains`); the plant's prior may move its moments off it."""
+        return self.pooled_with > 0 or self.residual <= max(max_misfit, self.chance_misfit)
 
 
 CHANCE_MISFIT_QUANTILE = 0.99

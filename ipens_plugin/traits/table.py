@@ -169,8 +169,7 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
             else:
                 notes.append("ellipsoid noise sigma fitted to the grain "
                              "(no leaf, nor enough noisy grains, gave the plant's)")
-            if fit.pooled_with or fit.is_ellipsoid(ELLIPSOID_MAX_MISFIT):
-                # a pooled grain passed the gate on its own fit; the plant's prior may move its moments off it
+            if fit.is_ellipsoid(ELLIPSOID_MAX_MISFIT):
                 out["volume"] = fit.volume
             else:
                 notes.append(f"ellipsoid misfit {fit.residual:.2f} (chance reaches {fit.chance_misfit:.2f}); "
