@@ -94,7 +94,7 @@ def test_planes_load_from_a_contiguous_checkpoint_and_stay_channels_last() -> No
     assert encoding.planes[0].is_contiguous(memory_format=torch.channels_last)
     positions = _points(100, 0.9)
     torch.testing.assert_close(encoding(positions), _grid_sample_product(saved["planes.0"], positions, "border"))
-    contiguous = cpu_lookup.triplane_product(saved["planes.0"], positions, border=True)  # a copy, same values
+    contiguous = cpu_lookup.triplane_products([(saved["planes.0"], positions, True)])  # a copy, same values
     torch.testing.assert_close(contiguous, encoding(positions))
 
 
@@ -138,6 +138,28 @@ def test_density_offset_is_the_box_grid_read_at_box_coordinates() -> None:
     torch.testing.assert_close(offset.detach(), direct.view(-1, 1), rtol=1e-5, atol=1e-6)
 
 
+
+def test_scene_and_box_planes_read_in_one_call_match_grid_sample() -> None:
+    """The CPU path writes the scene's and the box's lookups side by side in one tensor and reads the gradient's
+    columns in place; the grid_sample path (positions that need gradients) reads and concatenates them one by one."""
+    box = torch.tensor([[-0.5, -0.4, -0.3], [0.5, 0.6, 0.4]])
+    encoding = SceneAndObjectEncoding((8, 17), (12,), channels=3, object_aabb=box)
+    positions = _points(500, 1.4, seed=5)
+    weights = torch.randn(500, 9, generator=torch.Generator().manual_seed(6))
+
+    def features_and_grads(points: torch.Tensor):
+        encoding.zero_grad(set_to_none=True)
+        features, _ = encoding(points)
+        (features * weights).sum().backward()
+        return features.detach(), [p.grad.clone() for p in encoding.parameters()]
+
+    ours, our_grads = features_and_grads(positions)
+    reference, reference_grads = features_and_grads(positions.clone().requires_grad_(True))
+    assert (ours[:, 6:] == 0).any() and (ours[:, 6:] != 0).any()  # points on both sides of the box
+    torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-6)
+    for grad, expected in zip(our_grads, reference_grads):
+        torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-6)
+
 def test_kernels_serve_two_threads_at_once() -> None:
     """nerfstudio's viewer renders from its own thread while the trainer steps: both get their own results."""
     encoding = MultiPlaneEncoding((16, 32), channels=8)
@@ -167,7 +189,7 @@ def test_first_kernel_launch_warns_nothing() -> None:
         "warnings.filterwarnings('error', category=numba.NumbaWarning)\n"
         "from ipens_plugin.fields import cpu_lookup\n"
         "planes = torch.rand(3, 4, 8, 8, requires_grad=True)\n"
-        "cpu_lookup.triplane_product(planes, torch.rand(100, 3) * 2 - 1, border=True).sum().backward()\n"
+        "cpu_lookup.triplane_products([(planes, torch.rand(100, 3) * 2 - 1, True)]).sum().backward()\n"
         "print(numba.threading_layer())\n"
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)

@@ -11,6 +11,15 @@ backward of 65 536 ray-ordered points, 8 channels: 256^2 planes 33.6 -> 14.4 ms,
 21.8 -> 3.6 ms, 128^2 in-box planes (zeros outside) 23.2 -> 6.0 ms; a whole ipens-lite
 step, docs/cpu.md.
 
+Per point, finding the texels costs more than reading them (a plane's four corners and weights: ~11 ns, its
+reads ~7 ns on one core of an Intel Xeon), and a stored byte costs about as much as a computed flop on these
+memory-starved hosts. So each axis's two texels and weights are found once a point (the xy, xz and yz planes
+share their axes) and the backward gets those 24 bytes, not each plane's four corners and weights (96 bytes);
+a backward that recomputed them from the coordinates was slower than one that loads them. All lookups of one
+set of points write side by side into one output (no `cat`), and each backward reads its columns of the
+gradient in place (no contiguous copy). The lookups of an ipens-lite step, each timed alone: forward 48-53 ->
+34-39 ms, backward the same within 3 %; whole steps 1.06-1.07x (one process, alternating; docs/cpu.md).
+
 numba compiles the kernels on first use and caches them beside this module (a few seconds,
 once per installation). Values match `grid_sample(align_corners=True)` to float rounding
 (tests/test_plane_field.py). Gradients flow to the planes and the grid, not to the positions:
@@ -21,7 +30,7 @@ from __future__ import annotations
 
 import threading
 from contextlib import contextmanager
-from typing import Iterator, Tuple
+from typing import Iterator, Optional, Sequence, Tuple
 
 import numba
 import numpy as np
@@ -48,87 +57,90 @@ def _inside(index: int, resolution: int):
 
 
 @numba.njit(inline="always")
-def _bilinear_corners(u: float, v: float, resolution: int, border: bool):
-    """Flat indices and weights of the four texels around (u, v) in [-1, 1] (align_corners=True).
+def _axis_texels(u: float, resolution: int, border: bool):
+    """The two texels along one axis around u in [-1, 1] (align_corners=True), and their weights.
 
-    border: coordinates clamp to the edge texels; otherwise texels outside weigh 0."""
+    border: the coordinate clamps to the edge texels; otherwise texels outside weigh 0. The three planes
+    share their axes (xy, xz, yz), so each axis is computed once a point, not twice."""
     last = np.float32(resolution - 1)
     x = (u + np.float32(1.0)) * np.float32(0.5) * last
-    y = (v + np.float32(1.0)) * np.float32(0.5) * last
     if border:
         x = min(max(x, np.float32(0.0)), last)
-        y = min(max(y, np.float32(0.0)), last)
     fx = np.floor(x)
-    fy = np.floor(y)
-    wx = x - fx
-    wy = y - fy
-    x0, in_x0 = _inside(int(fx), resolution)
-    x1, in_x1 = _inside(int(fx) + 1, resolution)
-    y0, in_y0 = _inside(int(fy), resolution)
-    y1, in_y1 = _inside(int(fy) + 1, resolution)
-    return (y0 * resolution + x0, y0 * resolution + x1, y1 * resolution + x0, y1 * resolution + x1,
-            (np.float32(1.0) - wx) * (np.float32(1.0) - wy) * in_x0 * in_y0,
-            wx * (np.float32(1.0) - wy) * in_x1 * in_y0,
-            (np.float32(1.0) - wx) * wy * in_x0 * in_y1,
-            wx * wy * in_x1 * in_y1)
+    w = x - fx
+    i0, in0 = _inside(int(fx), resolution)
+    i1, in1 = _inside(int(fx) + 1, resolution)
+    return i0, i1, (np.float32(1.0) - w) * in0, w * in1
 
 
 @numba.njit(inline="always")
-def _bilinear_read(table, plane: int, channel: int, i00: int, i01: int, i10: int, i11: int,
-                   w00: float, w01: float, w10: float, w11: float):
-    """Channel `channel` of plane `plane` of a [3, R*R, C] table, bilinear from four texels and their weights."""
-    return (w00 * table[plane, i00, channel] + w01 * table[plane, i01, channel]
-            + w10 * table[plane, i10, channel] + w11 * table[plane, i11, channel])
+def _bilinear_read(table, plane: int, channel: int, resolution: int, col0: int, col1: int, row0: int, row1: int,
+                   wc0: float, wc1: float, wr0: float, wr1: float):
+    """Channel `channel` of plane `plane` of a [3, R*R, C] table, bilinear from its two columns and two rows."""
+    r0 = row0 * resolution
+    r1 = row1 * resolution
+    return (wr0 * (wc0 * table[plane, r0 + col0, channel] + wc1 * table[plane, r0 + col1, channel])
+            + wr1 * (wc0 * table[plane, r1 + col0, channel] + wc1 * table[plane, r1 + col1, channel]))
+
+
+@numba.njit(inline="always")
+def _keep_axis(texels, weights, i: int, axis: int, t0: int, t1: int, w0: float, w1: float) -> None:
+    """Store axis `axis` of point i (its two texels and weights) for the backward."""
+    texels[i, axis, 0] = t0
+    texels[i, axis, 1] = t1
+    weights[i, axis, 0] = w0
+    weights[i, axis, 1] = w1
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _triplane_forward(coords, table, resolution, border, out, reads, corners, weights):  # pragma: no cover - numba
-    """out[i] = xy * xz * yz plane reads of point i; reads, corners, weights kept for the backward.
+def _triplane_forward(coords, table, resolution, border, out, reads, texels, weights):  # pragma: no cover - numba
+    """out[i] = xy * xz * yz plane reads of point i; the reads and each axis's texels and weights kept for the backward.
 
-    coords [P, 3]; table [3, R*R, C] channels last; out [P, C]; reads [P, 3, C]; corners,
-    weights [P, 3, 4]. Plane p reads axes (0, 1), (0, 2), (1, 2): the first indexes columns.
-    (`_triplane_values` without the stores is the faster kernel where no backward follows; with
-    the stores added to it, it was twice as slow as this one.)"""
+    coords [P, 3]; table [3, R*R, C] channels last; out [P, C]; reads [P, 3, C]; texels, weights [P, 3, 2] (per
+    axis: a third of the corners and weights of the three planes, which share their axes). Plane p reads axes
+    (0, 1), (0, 2), (1, 2): the first indexes columns. (`_triplane_values` without the stores is the faster kernel
+    where no backward follows.)"""
     channels = table.shape[2]
     for i in numba.prange(coords.shape[0]):
-        for p in range(3):
-            a = 0 if p < 2 else 1
-            b = 1 if p == 0 else 2
-            i00, i01, i10, i11, w00, w01, w10, w11 = _bilinear_corners(coords[i, a], coords[i, b], resolution, border)
-            corners[i, p, 0] = i00
-            corners[i, p, 1] = i01
-            corners[i, p, 2] = i10
-            corners[i, p, 3] = i11
-            weights[i, p, 0] = w00
-            weights[i, p, 1] = w01
-            weights[i, p, 2] = w10
-            weights[i, p, 3] = w11
-            for c in range(channels):
-                reads[i, p, c] = _bilinear_read(table, p, c, i00, i01, i10, i11, w00, w01, w10, w11)
+        x0, x1, wx0, wx1 = _axis_texels(coords[i, 0], resolution, border)
+        y0, y1, wy0, wy1 = _axis_texels(coords[i, 1], resolution, border)
+        z0, z1, wz0, wz1 = _axis_texels(coords[i, 2], resolution, border)
+        _keep_axis(texels, weights, i, 0, x0, x1, wx0, wx1)
+        _keep_axis(texels, weights, i, 1, y0, y1, wy0, wy1)
+        _keep_axis(texels, weights, i, 2, z0, z1, wz0, wz1)
         for c in range(channels):
-            out[i, c] = reads[i, 0, c] * reads[i, 1, c] * reads[i, 2, c]
+            xy = _bilinear_read(table, 0, c, resolution, x0, x1, y0, y1, wx0, wx1, wy0, wy1)
+            xz = _bilinear_read(table, 1, c, resolution, x0, x1, z0, z1, wx0, wx1, wz0, wz1)
+            yz = _bilinear_read(table, 2, c, resolution, y0, y1, z0, z1, wy0, wy1, wz0, wz1)
+            reads[i, 0, c] = xy
+            reads[i, 1, c] = xz
+            reads[i, 2, c] = yz
+            out[i, c] = xy * xz * yz
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
 def _triplane_values(coords, table, resolution, border, out):  # pragma: no cover - numba
-    """out[i] = xy * xz * yz plane reads of point i, nothing kept: renders and lifting, where no backward follows.
-
-    The three planes' corners stay in registers and each channel's product is written once: 1.0-1.4x
-    faster than `_triplane_forward` (ray-ordered points, 2 cores of an AMD EPYC: 524 288 points on
-    64^2 planes of 4 channels 21.2 -> 14.8 ms, 65 536 on 128^2 of 8 channels 2.7 -> 2.1 ms)."""
+    """out[i] = xy * xz * yz plane reads of point i, nothing kept: renders and lifting, where no backward follows."""
     channels = table.shape[2]
     for i in numba.prange(coords.shape[0]):
-        a00, a01, a10, a11, aw00, aw01, aw10, aw11 = _bilinear_corners(coords[i, 0], coords[i, 1], resolution, border)
-        b00, b01, b10, b11, bw00, bw01, bw10, bw11 = _bilinear_corners(coords[i, 0], coords[i, 2], resolution, border)
-        c00, c01, c10, c11, cw00, cw01, cw10, cw11 = _bilinear_corners(coords[i, 1], coords[i, 2], resolution, border)
+        x0, x1, wx0, wx1 = _axis_texels(coords[i, 0], resolution, border)
+        y0, y1, wy0, wy1 = _axis_texels(coords[i, 1], resolution, border)
+        z0, z1, wz0, wz1 = _axis_texels(coords[i, 2], resolution, border)
         for c in range(channels):
-            out[i, c] = (_bilinear_read(table, 0, c, a00, a01, a10, a11, aw00, aw01, aw10, aw11)
-                         * _bilinear_read(table, 1, c, b00, b01, b10, b11, bw00, bw01, bw10, bw11)
-                         * _bilinear_read(table, 2, c, c00, c01, c10, c11, cw00, cw01, cw10, cw11))
+            out[i, c] = (_bilinear_read(table, 0, c, resolution, x0, x1, y0, y1, wx0, wx1, wy0, wy1)
+                         * _bilinear_read(table, 1, c, resolution, x0, x1, z0, z1, wx0, wx1, wz0, wz1)
+                         * _bilinear_read(table, 2, c, resolution, y0, y1, z0, z1, wy0, wy1, wz0, wz1))
+
+
+@numba.njit(inline="always")
+def _scatter(grad_table, plane: int, texel: int, weight: float, grad) -> None:
+    """grad_table[plane, texel] += weight * grad, all channels in one loop (the one numba vectorises)."""
+    for c in range(grad.shape[0]):
+        grad_table[plane, texel, c] += weight * grad[c]
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _triplane_backward(grad_out, reads, corners, weights, grad_table):  # pragma: no cover - numba
+def _triplane_backward(grad_out, reads, texels, weights, resolution, grad_table):  # pragma: no cover - numba
     """grad_table [3, R*R, C] += the scatter of grad_out [P, C] through the product and the plane reads.
 
     One task per plane, so no two write the same texel. Finer tasks (channel halves, texel halves)
@@ -138,54 +150,48 @@ def _triplane_backward(grad_out, reads, corners, weights, grad_table):  # pragma
     for p in numba.prange(3):
         q = 1 if p == 0 else 0
         r = 1 if p == 2 else 2
+        a = 0 if p < 2 else 1
+        b = 1 if p == 0 else 2
+        g = np.empty(channels, np.float32)
         for i in range(grad_out.shape[0]):
-            for k in range(4):
-                texel = corners[i, p, k]
-                w = weights[i, p, k]
-                for c in range(channels):
-                    grad_table[p, texel, c] += w * grad_out[i, c] * reads[i, q, c] * reads[i, r, c]
+            for c in range(channels):
+                g[c] = grad_out[i, c] * reads[i, q, c] * reads[i, r, c]
+            for j in range(2):
+                row = texels[i, b, j] * resolution
+                for k in range(2):
+                    _scatter(grad_table, p, row + texels[i, a, k], weights[i, b, j] * weights[i, a, k], g)
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
-def _trilinear_forward(coords, grid, out, corners, weights):  # pragma: no cover - numba
-    """out[i] = trilinear read of grid [D, H, W] at coords[i] = (x->W, y->H, z->D) in [-1, 1]; 0 outside."""
+def _trilinear_forward(coords, grid, out, texels, weights):  # pragma: no cover - numba
+    """out[i] = trilinear read of grid [D, H, W] at coords[i] = (x->W, y->H, z->D) in [-1, 1], 0 outside; each axis's
+    texels and weights [P, 3, 2] kept for the backward."""
     depth, height, width = grid.shape
     for i in numba.prange(coords.shape[0]):
-        x = (coords[i, 0] + np.float32(1.0)) * np.float32(0.5) * np.float32(width - 1)
-        y = (coords[i, 1] + np.float32(1.0)) * np.float32(0.5) * np.float32(height - 1)
-        z = (coords[i, 2] + np.float32(1.0)) * np.float32(0.5) * np.float32(depth - 1)
-        fx = np.floor(x)
-        fy = np.floor(y)
-        fz = np.floor(z)
-        x0 = int(fx)
-        y0 = int(fy)
-        z0 = int(fz)
-        total = np.float32(0.0)
-        for k in range(8):
-            dx = k & 1
-            dy = (k >> 1) & 1
-            dz = k >> 2
-            xi = x0 + dx
-            yi = y0 + dy
-            zi = z0 + dz
-            w = ((x - fx) if dx else (np.float32(1.0) - (x - fx))) \
-                * ((y - fy) if dy else (np.float32(1.0) - (y - fy))) \
-                * ((z - fz) if dz else (np.float32(1.0) - (z - fz)))
-            if xi < 0 or xi >= width or yi < 0 or yi >= height or zi < 0 or zi >= depth:
-                w = np.float32(0.0)
-                xi = yi = zi = 0
-            corners[i, k] = (zi * height + yi) * width + xi
-            weights[i, k] = w
-            total += w * grid[zi, yi, xi]
-        out[i] = total
+        x0, x1, wx0, wx1 = _axis_texels(coords[i, 0], width, False)
+        y0, y1, wy0, wy1 = _axis_texels(coords[i, 1], height, False)
+        z0, z1, wz0, wz1 = _axis_texels(coords[i, 2], depth, False)
+        _keep_axis(texels, weights, i, 0, x0, x1, wx0, wx1)
+        _keep_axis(texels, weights, i, 1, y0, y1, wy0, wy1)
+        _keep_axis(texels, weights, i, 2, z0, z1, wz0, wz1)
+        out[i] = (wz0 * (wy0 * (wx0 * grid[z0, y0, x0] + wx1 * grid[z0, y0, x1])
+                         + wy1 * (wx0 * grid[z0, y1, x0] + wx1 * grid[z0, y1, x1]))
+                  + wz1 * (wy0 * (wx0 * grid[z1, y0, x0] + wx1 * grid[z1, y0, x1])
+                           + wy1 * (wx0 * grid[z1, y1, x0] + wx1 * grid[z1, y1, x1])))
 
 
 @numba.njit(fastmath=_FASTMATH, cache=True)
-def _trilinear_backward(grad_out, corners, weights, grad_grid):  # pragma: no cover - numba
-    """grad_grid (flat) += the scatter of grad_out [P] to each point's eight corners (one thread: few points)."""
+def _trilinear_backward(grad_out, texels, weights, grad_grid):  # pragma: no cover - numba
+    """grad_grid [D, H, W] += the scatter of grad_out [P] to each point's eight corners (one thread: few points)."""
     for i in range(grad_out.shape[0]):
-        for k in range(8):
-            grad_grid[corners[i, k]] += weights[i, k] * grad_out[i]
+        for k in range(2):
+            z = texels[i, 2, k]
+            gz = grad_out[i] * weights[i, 2, k]
+            for j in range(2):
+                y = texels[i, 1, j]
+                gy = gz * weights[i, 1, j]
+                grad_grid[z, y, texels[i, 0, 0]] += gy * weights[i, 0, 0]
+                grad_grid[z, y, texels[i, 0, 1]] += gy * weights[i, 0, 1]
 
 
 @contextmanager
@@ -202,31 +208,52 @@ def _channels_last(planes: Tensor) -> np.ndarray:
     return planes.detach().permute(0, 2, 3, 1).contiguous().view(three, height * width, channels).numpy()
 
 
-class _TriplaneProduct(torch.autograd.Function):
+Lookup = Tuple[Tensor, Tensor, bool]
+"""One triplane lookup: [3, C, R, R] planes, [P, 3] coordinates in [-1, 1], border padding (else zeros)."""
+
+
+class _TriplaneProducts(torch.autograd.Function):
+    """Several triplane lookups of the same points, written side by side into one [P, sum C] tensor.
+
+    Each kernel writes its columns in place and each backward reads its columns of the incoming gradient
+    as they lie: no `cat` in the forward and no contiguous copy of a gradient slice in the backward, which
+    together cost ~9 ms of a 150 ms ipens-lite step (2 cores of an Intel Xeon)."""
+
     @staticmethod
-    def forward(ctx, planes: Tensor, coords: Tensor, border: bool) -> Tensor:
-        channels, resolution = planes.shape[1], planes.shape[-1]
-        points = len(coords)
-        out = torch.empty(points, channels)
-        reads = torch.empty(points, 3, channels)
-        corners = torch.empty(points, 3, 4, dtype=torch.int32)
-        weights = torch.empty(points, 3, 4)
+    def forward(ctx, borders: Tuple[bool, ...], coords: Tuple[Tensor, ...], *planes: Tensor) -> Tensor:
+        points = len(coords[0])
+        channels = [p.shape[1] for p in planes]
+        out = torch.empty(points, sum(channels))
+        saved = []
+        start = 0
         with _launch():
-            _triplane_forward(coords.detach().numpy(), _channels_last(planes), resolution, border,
-                              out.numpy(), reads.numpy(), corners.numpy(), weights.numpy())
-        ctx.save_for_backward(reads, corners, weights)
-        ctx.plane_shape = planes.shape
+            for plane, xyz, border, width in zip(planes, coords, borders, channels):
+                reads = torch.empty(points, 3, width)
+                texels = torch.empty(points, 3, 2, dtype=torch.int32)
+                weights = torch.empty(points, 3, 2)
+                _triplane_forward(xyz.detach().numpy(), _channels_last(plane), plane.shape[-1], border,
+                                  out[:, start:start + width].numpy(), reads.numpy(), texels.numpy(), weights.numpy())
+                saved += [reads, texels, weights]
+                start += width
+        ctx.save_for_backward(*saved)
+        ctx.plane_shapes = [p.shape for p in planes]
         return out
 
     @staticmethod
-    def backward(ctx, grad_out: Tensor) -> Tuple[Tensor, None, None]:
-        reads, corners, weights = ctx.saved_tensors
-        three, channels, height, width = ctx.plane_shape
-        grad_table = torch.zeros(three, height, width, channels)
+    def backward(ctx, grad_out: Tensor) -> Tuple[Optional[Tensor], ...]:
+        saved = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        grads = []
+        start = 0
         with _launch():
-            _triplane_backward(grad_out.contiguous().numpy(), reads.numpy(), corners.numpy(), weights.numpy(),
-                               grad_table.view(three, height * width, channels).numpy())
-        return grad_table.permute(0, 3, 1, 2), None, None
+            for k, (three, channels, height, width) in enumerate(ctx.plane_shapes):
+                reads, texels, weights = saved[3 * k:3 * k + 3]
+                grad_table = torch.zeros(three, height, width, channels)
+                _triplane_backward(grad_out[:, start:start + channels].numpy(), reads.numpy(), texels.numpy(),
+                                   weights.numpy(), width, grad_table.view(three, height * width, channels).numpy())
+                grads.append(grad_table.permute(0, 3, 1, 2))
+                start += channels
+        return (None, None, *grads)
 
 
 class _Trilinear(torch.autograd.Function):
@@ -234,21 +261,21 @@ class _Trilinear(torch.autograd.Function):
     def forward(ctx, grid: Tensor, coords: Tensor) -> Tensor:
         points = len(coords)
         out = torch.empty(points)
-        corners = torch.empty(points, 8, dtype=torch.int32)
-        weights = torch.empty(points, 8)
+        texels = torch.empty(points, 3, 2, dtype=torch.int32)
+        weights = torch.empty(points, 3, 2)
         with _launch():
             _trilinear_forward(coords.detach().numpy(), grid.detach().contiguous()[0, 0].numpy(), out.numpy(),
-                               corners.numpy(), weights.numpy())
-        ctx.save_for_backward(corners, weights)
+                               texels.numpy(), weights.numpy())
+        ctx.save_for_backward(texels, weights)
         ctx.grid_shape = grid.shape
         return out[:, None]
 
     @staticmethod
     def backward(ctx, grad_out: Tensor) -> Tuple[Tensor, None]:
-        corners, weights = ctx.saved_tensors
+        texels, weights = ctx.saved_tensors
         grad_grid = torch.zeros(ctx.grid_shape)
-        _trilinear_backward(grad_out.reshape(-1).contiguous().numpy(), corners.numpy(), weights.numpy(),
-                            grad_grid.view(-1).numpy())
+        _trilinear_backward(grad_out.reshape(-1).contiguous().numpy(), texels.numpy(), weights.numpy(),
+                            grad_grid[0, 0].numpy())
         return grad_grid, None
 
 
@@ -258,17 +285,25 @@ def applies(planes_or_grid: Tensor, coords: Tensor) -> bool:
             and coords.dtype == planes_or_grid.dtype == torch.float32)
 
 
-def triplane_product(planes: Tensor, coords: Tensor, border: bool) -> Tensor:
-    """[3, C, R, R] planes (xy, xz, yz), [P, 3] coords in [-1, 1] -> [P, C] product of the three bilinear reads.
+def triplane_products(lookups: Sequence[Lookup]) -> Tensor:
+    """Triplane lookups of the same P points -> [P, sum C]: per lookup, the product of the three bilinear reads
+    of its [3, C, R, R] planes (xy, xz, yz) at its [P, 3] coordinates in [-1, 1].
 
     Outside [-1, 1]: border=True reads the edge texels, False reads 0 (grid_sample's padding modes).
     Where no gradient is wanted (renders, lifting) the kernel keeps nothing for a backward."""
-    coords = coords.contiguous()
-    if torch.is_grad_enabled() and planes.requires_grad:
-        return _TriplaneProduct.apply(planes, coords, border)
-    out = torch.empty(len(coords), planes.shape[1])
+    planes = [p for p, _, _ in lookups]
+    coords = tuple(c.contiguous() for _, c, _ in lookups)
+    borders = tuple(b for _, _, b in lookups)
+    if torch.is_grad_enabled() and any(p.requires_grad for p in planes):
+        return _TriplaneProducts.apply(borders, coords, *planes)
+    out = torch.empty(len(coords[0]), sum(p.shape[1] for p in planes))
+    start = 0
     with _launch():
-        _triplane_values(coords.numpy(), _channels_last(planes), planes.shape[-1], border, out.numpy())
+        for plane, xyz, border in zip(planes, coords, borders):
+            width = plane.shape[1]
+            _triplane_values(xyz.numpy(), _channels_last(plane), plane.shape[-1], border,
+                             out[:, start:start + width].numpy())
+            start += width
     return out
 
 

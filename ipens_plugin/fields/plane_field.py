@@ -15,7 +15,7 @@ and the viewer stay nerfstudio's, and the same code runs on a GPU.
 
 from __future__ import annotations
 
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -63,12 +63,11 @@ class MultiPlaneEncoding(nn.Module):
     def forward(self, positions: Tensor) -> Tensor:
         """[P, 3] in [-1, 1] -> [P, channels * len(resolutions)] (outside: border values, or 0 with "zeros").
 
-        On a CPU, `cpu_lookup.triplane_product` reads the three planes of a resolution in one pass;
+        On a CPU, `cpu_lookup.triplane_products` reads the three planes of a resolution in one pass;
         elsewhere (a GPU, or positions that need gradients) one `grid_sample` over the three does.
         """
-        border = self.padding_mode == "border"
         if cpu_lookup.applies(self.planes[0], positions):
-            return torch.cat([cpu_lookup.triplane_product(planes, positions, border) for planes in self.planes], dim=-1)
+            return cpu_lookup.triplane_products(self.cpu_lookups(positions))
         coords = positions[:, _PLANE_AXES].permute(1, 0, 2).contiguous()[:, :, None, :]
         features = []
         for planes in self.planes:
@@ -76,6 +75,11 @@ class MultiPlaneEncoding(nn.Module):
             xy, xz, yz = sampled.view(3, self.channels, -1)
             features.append((xy * xz * yz).T)
         return torch.cat(features, dim=-1)
+
+    def cpu_lookups(self, positions: Tensor) -> List[cpu_lookup.Lookup]:
+        """This encoding's lookups for `cpu_lookup.triplane_products`, which may serve several encodings at once."""
+        border = self.padding_mode == "border"
+        return [(planes, positions, border) for planes in self.planes]
 
 
 class LInfContraction(SceneContraction):
@@ -123,11 +127,15 @@ class SceneAndObjectEncoding(nn.Module):
     def forward(self, positions: Tensor) -> Tuple[Tensor, Tensor]:
         """Training-frame positions [..., 3] -> (features [P, out_dim], log-density offset [P, 1]), P = prod(...)."""
         flat = positions.reshape(-1, 3)
-        features = self.scene(self.contraction(flat) / 2.0)
+        in_scene = self.contraction(flat) / 2.0
         lo, hi = self.object_aabb
         in_box = (flat - lo) / (hi - lo) * 2.0 - 1.0
-        if len(self.object.planes):
-            features = torch.cat([features, self.object(in_box)], dim=-1)
+        if cpu_lookup.applies(self.scene.planes[0], in_scene):
+            features = cpu_lookup.triplane_products(self.scene.cpu_lookups(in_scene) + self.object.cpu_lookups(in_box))
+        elif len(self.object.planes):
+            features = torch.cat([self.scene(in_scene), self.object(in_box)], dim=-1)
+        else:
+            features = self.scene(in_scene)
         if self.density_grid is None:
             return features, flat.new_zeros(len(flat), 1)
         return features, self._density_offset(in_box)
