@@ -6,10 +6,13 @@ Each reference is an independent path: nerfstudio's own `TriplaneEncoding` and
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -159,6 +162,39 @@ def test_scene_and_box_planes_read_in_one_call_match_grid_sample() -> None:
     torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-6)
     for grad, expected in zip(our_grads, reference_grads):
         torch.testing.assert_close(grad, expected, rtol=1e-4, atol=1e-6)
+
+
+def test_kernels_compiled_in_the_process_and_loaded_from_the_cache_compute_the_same_bits(tmp_path: Path) -> None:
+    """The first process after an install compiles the kernels and later ones load them from numba's cache; both
+    must give the same bits, or the first training of a fresh clone differs from every later one (with LLVM's
+    FMA contraction on, the in-process JIT and the cached object code rounded differently)."""
+    script = (
+        "import sys, numpy as np, torch\n"
+        "from ipens_plugin.fields import cpu_lookup\n"
+        "g = torch.Generator().manual_seed(0)\n"
+        "planes = torch.rand(3, 8, 33, 33, generator=g).to(memory_format=torch.channels_last).requires_grad_(True)\n"
+        "grid = torch.rand(1, 1, 9, 10, 11, generator=g).requires_grad_(True)\n"
+        "xyz = (torch.rand(4000, 3, generator=g) * 2.2 - 1.1).contiguous()\n"
+        "out = cpu_lookup.triplane_products([(planes, xyz, True), (planes, xyz, False)])\n"
+        "(out * torch.rand(out.shape, generator=g)).sum().backward()\n"
+        "density = cpu_lookup.trilinear(grid, xyz)\n"
+        "(density * torch.rand(density.shape, generator=g)).sum().backward()\n"
+        "with torch.no_grad():\n"
+        "    values = cpu_lookup.triplane_products([(planes, xyz, True)])\n"
+        "np.savez(sys.argv[1], out=out.detach().numpy(), planes=planes.grad.numpy(), density=density.detach().numpy(),\n"
+        "         grid=grid.grad.numpy(), values=values.numpy())\n"
+    )
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
+    runs = []
+    for name in ("compiled", "cached"):
+        done = subprocess.run([sys.executable, "-c", script, str(tmp_path / f"{name}.npz")], env=env,
+                              capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+        runs.append(np.load(tmp_path / f"{name}.npz"))
+    assert any((tmp_path / "numba-cache").rglob("*.nbc"))  # the second process did load a cache
+    for key in runs[0].files:
+        assert np.array_equal(runs[0][key], runs[1][key]), key
+
 
 def test_kernels_serve_two_threads_at_once() -> None:
     """nerfstudio's viewer renders from its own thread while the trainer steps: both get their own results."""

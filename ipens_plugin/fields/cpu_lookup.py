@@ -43,9 +43,13 @@ warns about it in every process."""
 _LAUNCH = threading.Lock()
 """One kernel launch at a time: nerfstudio's viewer renders from its own thread while training runs, and
 numba's workqueue layer (where no libgomp is found) cannot run two launches at once."""
-_FASTMATH = True
-"""All of LLVM's fast-math flags, "nnan" and "ninf" included: the positions are finite. (The narrower set without
-those two changed the rounding enough that a 300-step test field came out differently; it was not faster.)"""
+_FASTMATH = {"reassoc", "nsz", "arcp", "afn", "nnan", "ninf"}
+"""LLVM's fast-math flags but "contract" ("nnan" and "ninf" included: the positions are finite). With "contract",
+the kernels numba compiles in a process and the same kernels loaded from its cache fused multiply-adds differently
+(outputs 2e-7 apart), so the first training after an install or a change here parted from every later one: on an
+Intel Xeon, 18 of a field's 25 tensors differed at step 1000 between a first and a second run, two later runs were
+bit-identical, and the README demo's first run printed other IoUs. Without it both agree to the bit (a test runs a
+compile and a cache load); the lookups' forward is 4-7 % slower."""
 
 
 @numba.njit(inline="always")
