@@ -141,7 +141,6 @@ def test_density_offset_is_the_box_grid_read_at_box_coordinates() -> None:
     torch.testing.assert_close(offset.detach(), direct.view(-1, 1), rtol=1e-5, atol=1e-6)
 
 
-
 def test_scene_and_box_planes_read_in_one_call_match_grid_sample() -> None:
     """The CPU path writes the scene's and the box's lookups side by side in one tensor and reads the gradient's
     columns in place; the grid_sample path (positions that need gradients) reads and concatenates them one by one."""

@@ -88,12 +88,18 @@ def _bilinear_read(table, plane: int, channel: int, resolution: int, col0: int, 
 
 
 @numba.njit(inline="always")
-def _keep_axis(texels, weights, i: int, axis: int, t0: int, t1: int, w0: float, w1: float) -> None:
-    """Store axis `axis` of point i (its two texels and weights) for the backward."""
-    texels[i, axis, 0] = t0
-    texels[i, axis, 1] = t1
-    weights[i, axis, 0] = w0
-    weights[i, axis, 1] = w1
+def _kept_axes(coords, i: int, width: int, height: int, depth: int, border: bool, texels, weights):
+    """`_axis_texels` of point i's x (over `width`), y and z, stored in texels, weights [P, 3, 2] for the backward and
+    returned as (x0, x1, wx0, wx1, y0, ..., wz1)."""
+    x0, x1, wx0, wx1 = _axis_texels(coords[i, 0], width, border)
+    y0, y1, wy0, wy1 = _axis_texels(coords[i, 1], height, border)
+    z0, z1, wz0, wz1 = _axis_texels(coords[i, 2], depth, border)
+    for axis, (t0, t1, w0, w1) in enumerate(((x0, x1, wx0, wx1), (y0, y1, wy0, wy1), (z0, z1, wz0, wz1))):
+        texels[i, axis, 0] = t0
+        texels[i, axis, 1] = t1
+        weights[i, axis, 0] = w0
+        weights[i, axis, 1] = w1
+    return x0, x1, wx0, wx1, y0, y1, wy0, wy1, z0, z1, wz0, wz1
 
 
 @numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
@@ -106,12 +112,8 @@ def _triplane_forward(coords, table, resolution, border, out, reads, texels, wei
     where no backward follows.)"""
     channels = table.shape[2]
     for i in numba.prange(coords.shape[0]):
-        x0, x1, wx0, wx1 = _axis_texels(coords[i, 0], resolution, border)
-        y0, y1, wy0, wy1 = _axis_texels(coords[i, 1], resolution, border)
-        z0, z1, wz0, wz1 = _axis_texels(coords[i, 2], resolution, border)
-        _keep_axis(texels, weights, i, 0, x0, x1, wx0, wx1)
-        _keep_axis(texels, weights, i, 1, y0, y1, wy0, wy1)
-        _keep_axis(texels, weights, i, 2, z0, z1, wz0, wz1)
+        x0, x1, wx0, wx1, y0, y1, wy0, wy1, z0, z1, wz0, wz1 = _kept_axes(
+            coords, i, resolution, resolution, resolution, border, texels, weights)
         for c in range(channels):
             xy = _bilinear_read(table, 0, c, resolution, x0, x1, y0, y1, wx0, wx1, wy0, wy1)
             xz = _bilinear_read(table, 1, c, resolution, x0, x1, z0, z1, wx0, wx1, wz0, wz1)
@@ -172,12 +174,8 @@ def _trilinear_forward(coords, grid, out, texels, weights):  # pragma: no cover 
     texels and weights [P, 3, 2] kept for the backward."""
     depth, height, width = grid.shape
     for i in numba.prange(coords.shape[0]):
-        x0, x1, wx0, wx1 = _axis_texels(coords[i, 0], width, False)
-        y0, y1, wy0, wy1 = _axis_texels(coords[i, 1], height, False)
-        z0, z1, wz0, wz1 = _axis_texels(coords[i, 2], depth, False)
-        _keep_axis(texels, weights, i, 0, x0, x1, wx0, wx1)
-        _keep_axis(texels, weights, i, 1, y0, y1, wy0, wy1)
-        _keep_axis(texels, weights, i, 2, z0, z1, wz0, wz1)
+        x0, x1, wx0, wx1, y0, y1, wy0, wy1, z0, z1, wz0, wz1 = _kept_axes(
+            coords, i, width, height, depth, False, texels, weights)
         out[i] = (wz0 * (wy0 * (wx0 * grid[z0, y0, x0] + wx1 * grid[z0, y0, x1])
                          + wy1 * (wx0 * grid[z0, y1, x0] + wx1 * grid[z0, y1, x1]))
                   + wz1 * (wy0 * (wx0 * grid[z1, y0, x0] + wx1 * grid[z1, y0, x1])
