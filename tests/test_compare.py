@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import cv2
@@ -16,7 +17,8 @@ from ipens_plugin.synth.generate import read_surface_ply
 
 @pytest.fixture(scope="module")
 def scored(tmp_path_factory):
-    """A scene, and ipens-eval folders of two exports of its true surface: all organs, and all but the grains."""
+    """A scene, and ipens-eval folders of three exports of its true surface: all organs; all but the grains, which
+    are targets without points; all but the grains, which are no targets (as if nobody had clicked them)."""
     root = tmp_path_factory.mktemp("compare")
     scene = generate_scene(root / "scene", "rice", seed=1, frames=8, width=160, height=120)
     points, colours, instance = read_surface_ply(scene / "gt" / "surface.ply")
@@ -25,8 +27,10 @@ def scored(tmp_path_factory):
     targets = [{"id": i, "label": c} for i, c in sorted(class_of.items())]
     without_grains = np.where(np.isin(instance, [i for i, c in class_of.items() if c == "grain"]), 0, instance)
     folders = {}
-    for name, labels in (("no-grains", without_grains), ("truth", instance)):
-        export = write_instances(root / name, points, colours, labels, np.ones(len(points), np.float32), targets, "cm")
+    unclicked = [t for t in targets if t["label"] != "grain"]
+    for name, labels, listed in (("no-grains", without_grains, targets), ("truth", instance, targets),
+                                 ("unclicked-grains", without_grains, unclicked)):
+        export = write_instances(root / name, points, colours, labels, np.ones(len(points), np.float32), listed, "cm")
         assert evaluate.main([str(export), str(scene), "--output", str(root / name / "eval"), "--quiet"]) == 0
         folders[name] = root / name / "eval"
     return scene, folders
@@ -56,12 +60,58 @@ def test_report_sets_rows_side_by_side_and_blames_the_masks_for_missing_grains(s
     scene, folders = scored
     assert compare.main([str(scene), f"no-grains={folders['no-grains']}", f"truth={folders['truth']}"]) == 0
     text = capsys.readouterr().out
-    grain_row = next(line for line in text.splitlines() if line.strip().startswith("grain ") and "IoU" not in line)
+    lines = text.splitlines()
+    iou_rows = lines[lines.index(next(line for line in lines if line.startswith("3D segmentation IoU"))):]
+    grain_row = next(line for line in iou_rows if line.strip().startswith("grain "))
     assert grain_row.split()[1:] == ["0.000", "1.000"]
     grain_limit = next(line for line in text.splitlines() if "grain" in line and "limited by" in line)
     assert "the 2D masks" in grain_limit
     leaf_limit = next(line for line in text.splitlines() if "leaf" in line and "limited by" in line)
     assert "neither half" in leaf_limit
+
+
+def test_organs_without_prompts_are_counted_apart_and_the_verdict_is_on_the_targets(scored, capsys):
+    scene, folders = scored
+    grains = sum(c == "grain" for c in json.loads((scene / "gt" / "instances.json").read_text())["instances"]
+                 for c in [c["class"]])
+    assert compare.class_targets(folders["unclicked-grains"])["grain"] == (0, grains)
+    assert compare.class_targets(folders["no-grains"])["grain"] == (grains, grains)
+    assert compare.class_iou(folders["unclicked-grains"])["grain"] == 0.0
+    assert "grain" not in compare.class_iou(folders["unclicked-grains"], "targets")
+    assert compare.class_iou(folders["unclicked-grains"], "targets")["leaf"] == pytest.approx(1.0)
+    # the grains that nobody clicked are no target's values missing: their volumes are counted apart
+    volume = evaluate_rows(folders["unclicked-grains"] / "traits_eval.csv")[("volume", "grain")]
+    assert (int(volume["n"]), int(volume["n_missing"]), int(volume["n_untargeted"])) == (0, 0, grains)
+    volume = evaluate_rows(folders["no-grains"] / "traits_eval.csv")[("volume", "grain")]
+    assert (int(volume["n"]), int(volume["n_missing"]), int(volume["n_untargeted"])) == (0, grains, 0)
+
+    assert compare.main([str(scene), f"unclicked={folders['unclicked-grains']}", f"truth={folders['truth']}"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    prompted = lines[lines.index(next(line for line in lines if line.startswith("Organs with prompts"))) + 1]
+    assert prompted.split() == ["grain", "0", "of", str(grains), str(grains), "of", str(grains)]
+    verdicts = [line for line in lines if line.strip().startswith("grain") and ("prompt" in line or "limited" in line)]
+    assert len(verdicts) == 1 and f"{grains} of {grains} have no prompt" in verdicts[0]
+    # missing from the export while being targets: the masks are blamed, as before
+    assert compare.main([str(scene), f"no-grains={folders['no-grains']}", f"truth={folders['truth']}"]) == 0
+    text = capsys.readouterr().out
+    assert "have no prompt" not in text
+    assert "the 2D masks" in next(line for line in text.splitlines() if line.strip().startswith("grain") and "limited" in line)
+
+
+def evaluate_rows(path):
+    with open(path, newline="") as handle:
+        return {(r["trait"], r["class"]): r for r in csv.DictReader(handle)}
+
+
+def test_eval_folders_without_the_targets_rows_are_refused(scored, tmp_path, capsys):
+    scene, folders = scored
+    old = tmp_path / "old-eval"
+    old.mkdir()
+    rows = (folders["truth"] / "segmentation.csv").read_text().splitlines()
+    (old / "segmentation.csv").write_text("\n".join(r for r in rows if not r.startswith("targets,")) + "\n")
+    (old / "traits_eval.csv").write_bytes((folders["truth"] / "traits_eval.csv").read_bytes())
+    assert compare.main([str(scene), f"old={old}"]) == 2
+    assert "an older ipens-eval" in capsys.readouterr().err
 
 
 def test_bad_rows_are_refused(scored, tmp_path, capsys):

@@ -7,8 +7,10 @@ other with the organs' widths in pixels, and says, class by class, which half of
 limits the result: the 2D masks (the true masks do much better) or the field and lifting (even the
 true masks do not). Given a row of the scene's true organ points (every class at IoU 1: `ipens-eval
 SCENE/gt/surface.ply SCENE`), it also says, trait by trait, whether each other row's error is the trait
-estimator's or the organs' reconstruction's. EVAL folders are `ipens-eval --output` folders (segmentation.csv,
-traits_eval.csv).
+estimator's or the organs' reconstruction's. Organs without prompts are no target of any segmenter: how
+many each class has is printed, its IoU over the targets alone beside the one over all organs, and the
+verdicts are judged on the targets (on the demo's scene 39 of 51 grains were never clicked). EVAL folders
+are `ipens-eval --output` folders (segmentation.csv, traits_eval.csv).
 """
 
 from __future__ import annotations
@@ -63,13 +65,23 @@ def _read_rows(path: Path) -> List[Dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
-def class_iou(eval_dir: Path) -> Dict[str, float]:
-    """Class -> 3D IoU from an ipens-eval folder."""
-    return {r["class"]: float(r["iou"]) for r in _read_rows(Path(eval_dir) / "segmentation.csv") if r["level"] == "class"}
+def class_iou(eval_dir: Path, level: str = "class") -> Dict[str, float]:
+    """Class -> 3D IoU from an ipens-eval folder: over all organs (level "class") or the targets alone ("targets")."""
+    return {r["class"]: float(r["iou"]) for r in _read_rows(Path(eval_dir) / "segmentation.csv") if r["level"] == level}
+
+
+def class_targets(eval_dir: Path) -> Dict[str, Tuple[int, int]]:
+    """Class -> (targets, organs) from an ipens-eval folder: how many of the class's organs had prompts."""
+    counts: Dict[str, Dict[str, int]] = {}
+    for r in _read_rows(Path(eval_dir) / "segmentation.csv"):
+        if r["level"] in ("class", "targets"):
+            counts.setdefault(r["class"], {"targets": 0})[r["level"]] = int(r["n_instances"])
+    return {name: (c["targets"], c["class"]) for name, c in counts.items()}
 
 
 def trait_median_errors(eval_dir: Path) -> Dict[Tuple[str, str], Tuple[float, int, int]]:
-    """(trait, class) -> (median relative error, organs measured, organs missing) from an ipens-eval folder."""
+    """(trait, class) -> (median relative error, organs measured, targets without a value) from an ipens-eval
+    folder; organs that were no target are not counted."""
     out = {}
     for r in _read_rows(Path(eval_dir) / "traits_eval.csv"):
         if r["class"] != "all":
@@ -77,11 +89,20 @@ def trait_median_errors(eval_dir: Path) -> Dict[Tuple[str, str], Tuple[float, in
     return out
 
 
-def limiting_parts(first: Dict[str, float], truth: Dict[str, float], widths: Dict[str, float]) -> List[str]:
-    """One line per class saying what limits the first row's IoU, judged against the true-mask row."""
+def limiting_parts(first: Dict[str, float], truth: Dict[str, float], widths: Dict[str, float],
+                   targets: Dict[str, Tuple[int, int]]) -> List[str]:
+    """One line per class saying what limits the first row's IoU over its targets, judged against the true-mask
+    row's, after how many organs had no prompt (`targets`: class -> (targets, organs) of the first row)."""
     lines = []
-    for name in sorted(first):
-        ours, best = first[name], truth.get(name, float("nan"))
+    for name in sorted(set(first) | set(targets)):
+        prompted, organs = targets.get(name, (0, 0))
+        if prompted < organs:
+            lines.append(f"  {name:<8} {organs - prompted} of {organs} have no prompt (ipens-synth clicks the organs that "
+                         "show enough pixels on its key frames), so no segmenter looks for them"
+                         + (f"; on its {prompted} targets:" if prompted else ""))
+        if not prompted:
+            continue
+        ours, best = first.get(name, float("nan")), truth.get(name, float("nan"))
         width = f"{widths[name]:.1f} px wide" if name in widths else "width unknown"
         if best - ours >= MASKS_GAP_IOU:
             why = (f"the 2D masks: true masks reach {best:.2f}; a better 2D segmenter (--pipeline.segmenter sam2 "
@@ -125,13 +146,22 @@ def report(scene: Path, rows: Sequence[Tuple[str, Path]]) -> str:
     """The side-by-side text."""
     widths = organ_widths_px(scene)
     ious = [class_iou(path) for _, path in rows]
+    target_ious = [class_iou(path, "targets") for _, path in rows]
+    targets = [class_targets(path) for _, path in rows]
     traits = [trait_median_errors(path) for _, path in rows]
     names = [name for name, _ in rows]
     column = max(16, *(len(n) for n in names)) + 2
+    classes = sorted(set().union(*ious))
+
+    def block(title: str, cell) -> List[str]:
+        return [title.ljust(24) + "".join(n.rjust(column) for n in names),
+                *(f"  {name}".ljust(24) + "".join(cell(k, name).rjust(column) for k in range(len(rows)))
+                  for name in classes)]
+
     lines = ["Organ widths in the images (median, px): " + ", ".join(f"{k} {v:.1f}" for k, v in widths.items()), ""]
-    lines.append("3D segmentation IoU".ljust(24) + "".join(n.rjust(column) for n in names))
-    for name in sorted(set().union(*ious)):
-        lines.append(f"  {name}".ljust(24) + "".join(f"{iou.get(name, float('nan')):.3f}".rjust(column) for iou in ious))
+    lines += block("Organs with prompts", lambda k, name: "{} of {}".format(*targets[k].get(name, (0, 0))))
+    lines += [""] + block("3D segmentation IoU", lambda k, name: f"{ious[k].get(name, float('nan')):.3f}")
+    lines += [""] + block("... of the targets alone", lambda k, name: f"{target_ious[k].get(name, float('nan')):.3f}")
     lines.append("")
     lines.append("Trait median |error|".ljust(24) + "".join(n.rjust(column) for n in names))
     for key in sorted(set().union(*traits)):
@@ -141,8 +171,10 @@ def report(scene: Path, rows: Sequence[Tuple[str, Path]]) -> str:
             value = f"{100 * error:.0f} %" if measured else "-"
             cells.append((value + (f" ({missing} none)" if missing else "")).rjust(column))
         lines.append(f"  {key[1]} {key[0]}".ljust(24) + "".join(cells))
+    lines.append("  (of the targets; none: targets without a value)")
     if len(rows) > 1:
-        lines += ["", f"What limits '{names[0]}':", *limiting_parts(ious[0], ious[1], widths)]
+        lines += ["", f"What limits '{names[0]}':",
+                  *limiting_parts(target_ious[0], target_ious[1], widths, targets[0])]
     exact = next((k for k, iou in enumerate(ious) if iou and min(iou.values()) >= EXACT_IOU), None)
     if exact is not None:
         for k, name in enumerate(names):
@@ -160,6 +192,9 @@ def run(args: CompareArgs) -> int:
         for table in ("segmentation.csv", "traits_eval.csv"):
             if not (Path(path) / table).is_file():
                 raise FileNotFoundError(f"ipens-compare: {Path(path) / table} is missing (run ipens-eval --output {path})")
+        if not class_iou(Path(path), "targets") and class_iou(Path(path)):
+            raise ValueError(f"ipens-compare: {Path(path) / 'segmentation.csv'} has no rows of the targets alone "
+                             f"(an older ipens-eval wrote it): run ipens-eval --output {path} --overwrite")
         rows.append((name, Path(path)))
     print(report(args.scene, rows))
     return 0

@@ -11,6 +11,13 @@ Writes OUT/segmentation.csv (per class and per instance: IoU, precision, recall,
 paper's Tables 5-6), OUT/traits_eval.csv (RMSE, MAE, R^2, median relative error per trait and
 class), OUT/trait_pairs.csv (every predicted/true pair) and OUT/traits_scatter.png (predicted vs
 true), and prints the two tables.
+
+The export's targets (the ids its instances.json lists or its cloud carries) are the organs that had
+prompts; an organ with none is never segmented by any 2D segmenter. So segmentation.csv has a second
+set of class rows, level `targets`, scored over the class's targets only, and traits_eval.csv counts
+the organs that were no target (`n_untargeted`) apart from the targets that got no value
+(`n_missing`): on the README demo's scene 39 of 51 grains show too few pixels on the key frames to be
+clicked, and counted with the rest they hid how well the clicked ones came out.
 """
 
 from __future__ import annotations
@@ -138,12 +145,13 @@ def run(args: EvalArgs) -> int:
         per_instance = instance_scores(pred.instance, true_inst, ids)
     else:
         per_instance = point_set_scores(pred.points, pred.instance, true_pts, true_inst, args.tol, ids)
-    per_class = class_scores(per_instance, class_of)
+    targets = {int(i) for i in pred.labels_by_id}
     seg_header = ["level", "name", "class", "n_instances", "iou", "precision", "recall", "f1", "miou", "mf1"]
     seg_rows: List[List[object]] = []
-    for cls, s in per_class.items():
-        seg_rows.append(["class", cls, cls, int(s["n_instances"]), s["iou"], s["precision"], s["recall"], s["f1"],
-                         s["miou"], s["mf1"]])
+    for level, scored in (("class", per_instance), ("targets", {i: s for i, s in per_instance.items() if i in targets})):
+        for cls, s in class_scores(scored, class_of).items():
+            seg_rows.append([level, cls, cls, int(s["n_instances"]), s["iou"], s["precision"], s["recall"], s["f1"],
+                             s["miou"], s["mf1"]])
     for i, s in per_instance.items():
         seg_rows.append(["instance", i, class_of[i], 1, s["iou"], s["precision"], s["recall"], s["f1"], "", ""])
 
@@ -164,7 +172,7 @@ def run(args: EvalArgs) -> int:
                 continue
             value = row.get(trait) if row else None
             pairs.append((trait, class_of[i], i, float(value) if value is not None else float("nan"), true_value))
-    tr_header = ["trait", "class", "n", "n_missing", "rmse", "mae", "r2", "median_rel"]
+    tr_header = ["trait", "class", "n", "n_missing", "n_untargeted", "rmse", "mae", "r2", "median_rel"]
     tr_rows: List[List[object]] = []
     for trait in TRAITS:
         for cls in sorted({p[1] for p in pairs if p[0] == trait}) + ["all"]:
@@ -172,8 +180,9 @@ def run(args: EvalArgs) -> int:
             if not sel:
                 continue
             e = trait_errors(np.array([p[3] for p in sel]), np.array([p[4] for p in sel]))
-            tr_rows.append([trait, cls, int(e["n"]), len(sel) - int(e["n"]), e["rmse"], e["mae"], e["r2"],
-                            e["median_rel"]])
+            untargeted = sum(p[2] not in targets for p in sel)
+            tr_rows.append([trait, cls, int(e["n"]), len(sel) - int(e["n"]) - untargeted, untargeted, e["rmse"],
+                            e["mae"], e["r2"], e["median_rel"]])
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "segmentation.csv", _table(seg_header, seg_rows))
     atomic_write_text(out / "traits_eval.csv", _table(tr_header, tr_rows))
@@ -184,6 +193,8 @@ def run(args: EvalArgs) -> int:
         matching = "shared points" if same_points else f"nearest neighbour within {args.tol} {units}"
         print(f"segmentation ({matching}):")
         print(_pretty(seg_header[1:], [r[1:] for r in seg_rows if r[0] == "class"]))
+        print("\nsegmentation of the targets alone (the organs that had prompts):")
+        print(_pretty(seg_header[1:], [r[1:] for r in seg_rows if r[0] == "targets"]))
         print(f"\ntraits ({units}):")
         print(_pretty(tr_header, tr_rows))
         print(f"\nipens-eval: wrote {', '.join(OUTPUTS)} to {out}", file=sys.stderr)
