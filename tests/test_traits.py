@@ -484,6 +484,22 @@ def test_few_grains_take_the_leaves_noise_or_their_joint_one() -> None:
     assert all("nor enough noisy grains" in r["note"] for r in alone)
 
 
+def test_a_grain_flatter_than_the_plants_noise_is_flagged() -> None:
+    # A radiance-field grain can come out as a flat blob: its thickness scatter (here 0.3 mm) is less than the 1 mm the
+    # plant's leaves show, so the fit with that sigma held flattens it to a disc of near-zero volume; the note says so.
+    rng = np.random.default_rng(32)
+    points, instance, labels, _ = noisy_plant(2, 2, rng)
+    radius, angle = np.sqrt(rng.random(200)), rng.random(200) * 2 * np.pi
+    blob = np.column_stack([0.5 * radius * np.cos(angle), 0.25 * radius * np.sin(angle), np.zeros(200)])
+    blob = blob + rng.normal(scale=0.03, size=blob.shape) + [5.0, 5.0, 5.0]
+    rows = traits_rows(np.vstack([points, blob]), np.concatenate([instance, np.full(200, 5)]), {**labels, 5: "grain"},
+                       "cm", progress=False)
+    flat, grains = rows[4], rows[2:4]
+    assert "ellipsoid flat" in flat["note"] and "no thickness" in flat["note"]
+    assert flat["volume_ellipsoid"] < 0.05 * (4 / 3 * np.pi * 0.5 * 0.25 * 0.1)
+    assert not any("ellipsoid flat" in r["note"] for r in grains)
+
+
 def test_quadric_projection_denoises_without_shrinking() -> None:
     rng = np.random.default_rng(5)
     d = rng.normal(size=(6000, 3))

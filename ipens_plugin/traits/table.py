@@ -70,6 +70,13 @@ solid. Measured at the maximum-likelihood fit: generated grains of ~150 points w
 (ellipsoid, +3 to +12 %, where the alpha solid reads -5 to -8 %); two clean touching grains 0.17 against 0.13 (an
 ellipsoid to either bound). Under noise the fit takes much of a misfit as noise, so the gate only catches clearly
 non-ellipsoidal, well-sampled clouds."""
+FLAT_GRAIN_SHARE = 0.1
+"""A grain whose fitted ellipsoid is thinner than this share of the noise sigma shows no thickness the noise leaves
+room for: its volume is near 0 and says nothing, and the note says so. Radiance-field grains do this where the
+plant's sigma is held: the README demo's exported grains are flat blobs whose thinnest scatter (1.1-1.3 mm) the
+plant's 1.4 mm explains, and all 9 of its measured grains fitted a thinnest semi-axis under 0.0005 mm. Of 60 of
+`bench_traits.py`'s noisy grains, each fitted alone with sigma held at the true 1 mm, one did."""
+
 
 @dataclass(frozen=True)
 class PlantNoise:
@@ -169,6 +176,10 @@ def _solid(points: np.ndarray, spacing: float, voxel: float, keep: Dict[str, obj
             else:
                 notes.append("ellipsoid noise sigma fitted to the grain "
                              "(no leaf, nor enough noisy grains, gave the plant's)")
+            thinnest = float(np.min(fit.semi_axes))
+            if thinnest < FLAT_GRAIN_SHARE * fit.sigma:
+                notes.append(f"ellipsoid flat: thinnest semi-axis {thinnest:.2g} under noise sigma {fit.sigma:.3g}, "
+                             "the points show no thickness (volume unreliable)")
             if fit.is_ellipsoid(ELLIPSOID_MAX_MISFIT):
                 out["volume"] = fit.volume
             else:
