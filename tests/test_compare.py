@@ -109,7 +109,11 @@ def test_eval_folders_without_the_targets_rows_are_refused(scored, tmp_path, cap
     old.mkdir()
     rows = (folders["truth"] / "segmentation.csv").read_text().splitlines()
     (old / "segmentation.csv").write_text("\n".join(r for r in rows if not r.startswith("targets,")) + "\n")
-    (old / "traits_eval.csv").write_bytes((folders["truth"] / "traits_eval.csv").read_bytes())
+    traits = list(csv.DictReader(open(folders["truth"] / "traits_eval.csv", newline="")))
+    with open(old / "traits_eval.csv", "w", newline="") as handle:  # as ipens-eval wrote it before n_untargeted
+        writer = csv.DictWriter(handle, [k for k in traits[0] if k != "n_untargeted"], extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(traits)
     assert compare.main([str(scene), f"old={old}"]) == 2
     assert "an older ipens-eval" in capsys.readouterr().err
 

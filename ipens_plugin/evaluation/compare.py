@@ -192,9 +192,9 @@ def run(args: CompareArgs) -> int:
         for table in ("segmentation.csv", "traits_eval.csv"):
             if not (Path(path) / table).is_file():
                 raise FileNotFoundError(f"ipens-compare: {Path(path) / table} is missing (run ipens-eval --output {path})")
-        if not class_iou(Path(path), "targets") and class_iou(Path(path)):
-            raise ValueError(f"ipens-compare: {Path(path) / 'segmentation.csv'} has no rows of the targets alone "
-                             f"(an older ipens-eval wrote it): run ipens-eval --output {path} --overwrite")
+        if "n_untargeted" not in (_read_rows(Path(path) / "traits_eval.csv") or [{}])[0]:
+            raise ValueError(f"ipens-compare: {path} does not count the organs without prompts apart (an older "
+                             f"ipens-eval wrote it): run ipens-eval --output {path} --overwrite")
         rows.append((name, Path(path)))
     print(report(args.scene, rows))
     return 0
