@@ -72,8 +72,7 @@ def test_report_sets_rows_side_by_side_and_blames_the_masks_for_missing_grains(s
 
 def test_organs_without_prompts_are_counted_apart_and_the_verdict_is_on_the_targets(scored, capsys):
     scene, folders = scored
-    grains = sum(c == "grain" for c in json.loads((scene / "gt" / "instances.json").read_text())["instances"]
-                 for c in [c["class"]])
+    grains = sum(i["class"] == "grain" for i in json.loads((scene / "gt" / "instances.json").read_text())["instances"])
     assert compare.class_targets(folders["unclicked-grains"])["grain"] == (0, grains)
     assert compare.class_targets(folders["no-grains"])["grain"] == (grains, grains)
     assert compare.class_iou(folders["unclicked-grains"])["grain"] == 0.0
@@ -103,19 +102,24 @@ def evaluate_rows(path):
         return {(r["trait"], r["class"]): r for r in csv.DictReader(handle)}
 
 
-def test_eval_folders_without_the_targets_rows_are_refused(scored, tmp_path, capsys):
+def test_eval_folders_an_older_ipens_eval_wrote_are_refused(scored, tmp_path, capsys):
     scene, folders = scored
     old = tmp_path / "old-eval"
     old.mkdir()
     rows = (folders["truth"] / "segmentation.csv").read_text().splitlines()
     (old / "segmentation.csv").write_text("\n".join(r for r in rows if not r.startswith("targets,")) + "\n")
-    traits = list(csv.DictReader(open(folders["truth"] / "traits_eval.csv", newline="")))
+    traits = list(evaluate_rows(folders["truth"] / "traits_eval.csv").values())
     with open(old / "traits_eval.csv", "w", newline="") as handle:  # as ipens-eval wrote it before n_untargeted
         writer = csv.DictWriter(handle, [k for k in traits[0] if k != "n_untargeted"], extrasaction="ignore")
         writer.writeheader()
         writer.writerows(traits)
     assert compare.main([str(scene), f"old={old}"]) == 2
     assert "an older ipens-eval" in capsys.readouterr().err
+    header_only = tmp_path / "no-traits"
+    header_only.mkdir()
+    (header_only / "segmentation.csv").write_bytes((folders["truth"] / "segmentation.csv").read_bytes())
+    (header_only / "traits_eval.csv").write_text((folders["truth"] / "traits_eval.csv").read_text().splitlines()[0] + "\n")
+    assert compare.main([str(scene), f"no-traits={header_only}"]) == 0
 
 
 def test_bad_rows_are_refused(scored, tmp_path, capsys):

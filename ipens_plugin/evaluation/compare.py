@@ -65,6 +65,12 @@ def _read_rows(path: Path) -> List[Dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
+def _columns(path: Path) -> List[str]:
+    """The header of a CSV file (also where it has no rows)."""
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle).fieldnames or [])
+
+
 def class_iou(eval_dir: Path, level: str = "class") -> Dict[str, float]:
     """Class -> 3D IoU from an ipens-eval folder: over all organs (level "class") or the targets alone ("targets")."""
     return {r["class"]: float(r["iou"]) for r in _read_rows(Path(eval_dir) / "segmentation.csv") if r["level"] == level}
@@ -192,7 +198,7 @@ def run(args: CompareArgs) -> int:
         for table in ("segmentation.csv", "traits_eval.csv"):
             if not (Path(path) / table).is_file():
                 raise FileNotFoundError(f"ipens-compare: {Path(path) / table} is missing (run ipens-eval --output {path})")
-        if "n_untargeted" not in (_read_rows(Path(path) / "traits_eval.csv") or [{}])[0]:
+        if "n_untargeted" not in _columns(Path(path) / "traits_eval.csv"):
             raise ValueError(f"ipens-compare: {path} does not count the organs without prompts apart (an older "
                              f"ipens-eval wrote it): run ipens-eval --output {path} --overwrite")
         rows.append((name, Path(path)))
