@@ -21,7 +21,7 @@ from ipens_plugin.traits.preprocess import (config_for, mean_spacing, preprocess
 from ipens_plugin.traits.shape import (ShapePrior, _prior_penalty, ball_height_share, estimate_noise,
                                        fit_ellipsoid_noisy, fit_plant_grains, fit_shared_noise)
 from ipens_plugin.formats.traits_csv import COLUMNS, REQUIRED_COLUMNS
-from ipens_plugin.traits.table import PlantNoise, compute_traits, traits_rows
+from ipens_plugin.traits.table import PlantNoise, compute_traits, organ_threads, traits_rows
 from ipens_plugin.traits.volume import TraitError, alpha_solid, volume_voxels
 
 
@@ -482,6 +482,21 @@ def test_few_grains_take_the_leaves_noise_or_their_joint_one() -> None:
     alone = traits_rows(points[instance >= 9], instance[instance >= 9] - 8, {1: "grain", 2: "grain"}, "cm",
                         progress=False)
     assert all("nor enough noisy grains" in r["note"] for r in alone)
+
+
+def test_rows_do_not_depend_on_how_many_organs_run_side_by_side(monkeypatch: pytest.MonkeyPatch) -> None:
+    # organs and the grains' pooled fits run on threads (`table.organ_threads`); each row is the same either way
+    rng = np.random.default_rng(33)
+    points, instance, labels, _ = noisy_plant(8, 2, rng)
+    by_threads = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("OMP_NUM_THREADS", threads)
+        assert organ_threads() == int(threads)
+        by_threads[threads] = traits_rows(points, instance, labels, "cm", progress=False)
+    one, three = by_threads["1"], by_threads["3"]
+    assert [r["id"] for r in three] == list(range(1, 11))
+    assert all("axis ratios drawn to the mean of the plant's 8 grains" in r["note"] for r in three[2:])
+    assert one == three
 
 
 def test_a_grain_flatter_than_the_plants_noise_is_flagged() -> None:

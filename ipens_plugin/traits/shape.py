@@ -18,7 +18,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import List, Optional, Sequence, Tuple
+from itertools import repeat
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
@@ -473,8 +474,8 @@ SHAPE_POOL_TOL = 0.01
 SHAPE_POOL_MAX_ROUNDS = 5
 
 
-def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
-                     max_misfit: float) -> List[Optional[EllipsoidFit]]:
+def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float], max_misfit: float,
+                     map_fn: Callable = map) -> List[Optional[EllipsoidFit]]:
     """Each grain's ellipsoid (`fit_ellipsoid_noisy` with `sigma`), its axis ratios drawn towards its plant's.
 
     With 1 mm of noise on a grain 2 mm thick the likelihood cannot tell the grain's thickness from the noise (the
@@ -489,17 +490,23 @@ def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
     -0.12 and -0.39 to -0.21: the collapsed grains come back); what remains is the bias the plant's grains share.
     Only grains whose sigma is held at `sigma` and whose own fit is an ellipsoid (`EllipsoidFit.is_ellipsoid`)
     enter, and only where SHAPE_POOL_MIN_GRAINS do; the others keep their own fit. None where a cloud has no fit
-    (too few points, flat).
+    (too few points, flat). map_fn: the `map` the grains' independent fits go through (a thread pool's: the fits do
+    not depend on it).
     """
+    def own(pts: np.ndarray) -> Optional[Tuple[np.ndarray, float, np.ndarray, bool]]:
+        try:
+            return _own_fit(pts, sigma)
+        except TraitError:
+            return None
+
+    clouds = [np.asarray(cloud, dtype=np.float64) for cloud in clouds]
     fits: List[Optional[EllipsoidFit]] = []
     pooled = []  # [index, points, normalised points, centre, scale, theta]
-    for k, cloud in enumerate(clouds):
-        pts = np.asarray(cloud, dtype=np.float64)
-        try:
-            centre, scale, theta, fixed = _own_fit(pts, sigma)
-        except TraitError:
+    for k, (pts, fit) in enumerate(zip(clouds, map_fn(own, clouds))):
+        if fit is None:
             fits.append(None)
             continue
+        centre, scale, theta, fixed = fit
         fits.append(_ellipsoid(pts, centre, scale, theta, fixed))
         if fixed and fits[-1].is_ellipsoid(max_misfit):
             pooled.append([k, pts, (pts - centre) / scale, centre, scale, theta])
@@ -508,8 +515,9 @@ def fit_plant_grains(clouds: Sequence[np.ndarray], sigma: Optional[float],
     mean = np.median([_log_ratios(g[5][:9].reshape(3, 3)) for g in pooled], axis=0)
     for _ in range(SHAPE_POOL_MAX_ROUNDS):
         prior = ShapePrior(mean, SHAPE_PRIOR_SD)
-        for g in pooled:
-            g[5] = _fit_theta(g[2], g[5], True, prior)
+        thetas = list(map_fn(_fit_theta, [g[2] for g in pooled], [g[5] for g in pooled], repeat(True), repeat(prior)))
+        for g, theta in zip(pooled, thetas):
+            g[5] = theta
         previous, mean = mean, np.mean([_log_ratios(g[5][:9].reshape(3, 3)) for g in pooled], axis=0)
         if np.abs(mean - previous).max() < SHAPE_POOL_TOL:
             break

@@ -29,7 +29,9 @@ Every figure that cannot be computed is left empty and the `note` column says wh
 
 from __future__ import annotations
 
+import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -331,8 +333,16 @@ def compute_traits(points: np.ndarray, label: str, units: str, instance_id: int 
 BLAS_THREADS = 1
 """The trait math is many small matrix products and factorisations per organ, where a second BLAS thread only waits
 for the first: the bench's plant (40 grains, 6 leaves, 3 stems) took 20.4-27.8 s of CPU and 11.7-16.3 s wall with
-OpenBLAS's 2 threads, 10.8-11.8 s of both with 1 (AMD EPYC, 2 cores, alternating in one process). A trial's
-other plants get the second core."""
+OpenBLAS's 2 threads, 10.8-11.8 s of both with 1 (AMD EPYC, 2 cores, alternating in one process). The cores are
+used by measuring organs side by side instead (`organ_threads`)."""
+
+
+def organ_threads() -> int:
+    """Organs measured side by side: OMP_NUM_THREADS where set (a trial's plant job sets it to its cores), else the
+    cores this process may run on. Threads, not processes: NumPy and SciPy release the GIL in the array work, and a
+    trial's worker processes may not start processes of their own."""
+    given = os.environ.get("OMP_NUM_THREADS", "")
+    return max(1, int(given)) if given.isdigit() else max(1, len(os.sched_getaffinity(0)))
 
 
 @ieee_floats()
@@ -343,32 +353,41 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
 
     The leaves are measured first; the plant's noise (`plant_noise`: the grains' joint one, or the median of the
     leaves') goes to the grains' ellipsoid fits, which are made together (`shape.fit_plant_grains`: their axis
-    ratios drawn to the plant's mean shape).
+    ratios drawn to the plant's mean shape). Organs, and the grains' fits, run on `organ_threads` threads; the rows do
+    not depend on how many.
 
     notes_by_id: the instances file's own note per target (e.g. "no points: ..."), put first in the row's note.
     """
     ids = sorted(set(int(i) for i in labels_by_id) | set(int(i) for i in np.unique(instance) if i > 0))
     label = {tid: labels_by_id.get(tid, "unknown") for tid in ids}
     leaves = [tid for tid in ids if organ_rule(label[tid]) == "leaf"]
-    # leaves first: theirs is the plant's noise where its grains do not fix one
-    order = leaves + [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
-    organ = {tid: points[instance == tid] for tid in order}  # the grains' are read twice: noise, then rows
+    others = [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
+    organ = {tid: points[instance == tid] for tid in ids}  # the grains' are read twice: noise, then rows
     rows: Dict[int, Dict[str, object]] = {}
-    noise: Optional[PlantNoise] = None
-    grain_fits: Dict[int, Optional[EllipsoidFit]] = {}
-    with threadpool_limits(limits=BLAS_THREADS):
-        for k, tid in enumerate(tqdm(order, desc="ipens-traits", unit="instance", disable=not progress,
-                                     file=sys.stderr)):
-            if k == len(leaves):
-                grain_ids = [g for g in order[k:] if organ_rule(label[g]) == "grain"]
-                grains = [finite_points(organ[g])[0] for g in grain_ids]
-                noise = plant_noise(list(rows.values()), grains)
-                grain_fits = dict(zip(grain_ids, fit_plant_grains(grains, noise.sigma if noise else None,
-                                                                  ELLIPSOID_MAX_MISFIT)))
-            rows[tid] = compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise, grain_fits.get(tid))
-            given = (notes_by_id or {}).get(tid)
-            if given:
-                rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
+    bar = tqdm(total=len(ids), desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr)
+    with threadpool_limits(limits=BLAS_THREADS), ThreadPoolExecutor(organ_threads()) as pool:
+
+        def measure(tids: List[int], noise: Optional[PlantNoise], grain_fits: Dict[int, Optional[EllipsoidFit]]) -> None:
+            def one(tid: int) -> Dict[str, object]:
+                with ieee_floats():  # the mode is per thread
+                    return compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise, grain_fits.get(tid))
+
+            for tid, row in zip(tids, pool.map(one, tids)):
+                rows[tid] = row
+                bar.update()
+
+        # leaves first: theirs is the plant's noise where its grains do not fix one
+        measure(leaves, None, {})
+        grain_ids = [g for g in others if organ_rule(label[g]) == "grain"]
+        grains = [finite_points(organ[g])[0] for g in grain_ids]
+        noise = plant_noise(list(rows.values()), grains) if others else None
+        grain_fits = dict(zip(grain_ids, fit_plant_grains(grains, noise.sigma if noise else None, ELLIPSOID_MAX_MISFIT,
+                                                          map_fn=pool.map)))
+        measure(others, noise, grain_fits)
+    bar.close()
+    for tid, given in (notes_by_id or {}).items():
+        if given and tid in rows:
+            rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
     return [rows[tid] for tid in ids]
 
 
