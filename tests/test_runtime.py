@@ -72,9 +72,12 @@ def test_malloc_tuned_by_the_user_is_left_alone(monkeypatch):
 
 
 _FLAT_LEAF_AFTER_TRAINER = """
+import threading
+
 import numpy as np
 import ipens_plugin.trainer  # turns on flush-to-zero, as in ns-train, ns-export and ns-viewer
 from ipens_plugin.runtime import ieee_floats
+from ipens_plugin.traits import table
 from ipens_plugin.traits.table import compute_traits
 
 tiny = np.array([1e-310])
@@ -84,17 +87,28 @@ with ieee_floats():
     inside = kept()
 rng = np.random.default_rng(0)
 sheet = np.stack([rng.random(4000) * 10, rng.random(4000) - 0.5, np.zeros(4000)], 1)  # 10 x 1 cm, z = 0
-row = compute_traits(np.vstack([sheet, [[5.0, 0.0, 3.0], [2.0, 4.0, -2.0]]]), "leaf", "cm")
-print(before, inside, kept(), row["area"])
+leaf = np.vstack([sheet, [[5.0, 0.0, 3.0], [2.0, 4.0, -2.0]]])
+row = compute_traits(leaf, "leaf", "cm")
+# the plant's table measures its organs on a thread pool (OMP_NUM_THREADS=2 here): its threads keep the default mode
+modes = []
+def spy(*args, **kwargs):
+    modes.append((threading.current_thread() is not threading.main_thread(), kept()))
+    return compute_traits(*args, **kwargs)
+table.compute_traits = spy
+rows = table.traits_rows(np.vstack([leaf, leaf + [0.0, 5.0, 0.0]]), np.repeat([1, 2], len(leaf)),
+                         {1: "leaf", 2: "leaf"}, "cm", progress=False)
+assert modes and all(in_pool and mode for in_pool, mode in modes), modes
+print(before, inside, kept(), row["area"], rows[0]["area"], rows[1]["area"])
 """
 
 
 def test_traits_run_with_denormals_in_a_process_that_flushes_them():
     """The trainer's import turns on flush-to-zero; SciPy's k-d tree then recursed until a segmentation fault on a
-    flat leaf's points. The trait table runs in the default mode and leaves the caller's mode as it found it."""
+    flat leaf's points. The trait table runs in the default mode, on its threads too, and leaves the caller's mode as it
+    found it."""
     run = subprocess.run([str(BIN / "python"), "-c", _FLAT_LEAF_AFTER_TRAINER], capture_output=True, text=True,
-                         env=_bare_environment(), timeout=300)
+                         env={**_bare_environment(), "OMP_NUM_THREADS": "2"}, timeout=300)
     assert run.returncode == 0, f"exit code {run.returncode}: {run.stderr[-2000:]}"
-    before, inside, after, area = run.stdout.split()
+    before, inside, after, *areas = run.stdout.split()
     assert (before, inside, after) == ("False", "True", "False")
-    assert abs(float(area) - 10.0) < 0.5
+    assert all(abs(float(area) - 10.0) < 0.5 for area in areas)

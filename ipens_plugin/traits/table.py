@@ -365,12 +365,13 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
     organ = {tid: points[instance == tid] for tid in ids}  # the grains' are read twice: noise, then rows
     rows: Dict[int, Dict[str, object]] = {}
     bar = tqdm(total=len(ids), desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr)
+    # the pool's threads start inside ieee_floats and keep its mode (a new thread takes its creator's floating-point
+    # environment; one made outside would flush denormals where the trainer is imported, and cKDTree needs them)
     with threadpool_limits(limits=BLAS_THREADS), ThreadPoolExecutor(organ_threads()) as pool:
 
         def measure(tids: List[int], noise: Optional[PlantNoise], grain_fits: Dict[int, Optional[EllipsoidFit]]) -> None:
             def one(tid: int) -> Dict[str, object]:
-                with ieee_floats():  # the mode is per thread
-                    return compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise, grain_fits.get(tid))
+                return compute_traits(organ[tid], label[tid], units, tid, voxel_cm, noise, grain_fits.get(tid))
 
             for tid, row in zip(tids, pool.map(one, tids)):
                 rows[tid] = row
