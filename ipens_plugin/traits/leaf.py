@@ -203,10 +203,10 @@ def arap_flatten(vertices: np.ndarray, faces: np.ndarray, init_uv: np.ndarray, i
     it = 0
     for it in range(1, iterations + 1):
         # local step: the rotation R(angle) maximising tr(R^T C), C = sum_k cot_k du_k x_k^T, is angle =
-        # atan2(C10 - C01, C00 + C11): the proper-rotation Procrustes solution in 2D, in closed form (a batched
-        # SVD with a reflection fix gave the same rotations at 4x the cost of the whole flattening)
+        # atan2(C10 - C01, C00 + C11): the proper-rotation Procrustes solution in 2D, in closed form (with a batched
+        # SVD and a reflection fix, the same rotations, the whole flattening took 3-4x as long)
         du = [uv[h] - uv[t] for h, t in zip(heads, tails)]
-        c_sum = sum(w[:, None] * (d * x).sum(axis=1, keepdims=True) for w, d, x in zip(cots.T, du, x_edges))[:, 0]
+        c_sum = sum(w * (d * x).sum(axis=1) for w, d, x in zip(cots.T, du, x_edges))
         c_skew = sum(w * (d[:, 1] * x[:, 0] - d[:, 0] * x[:, 1]) for w, d, x in zip(cots.T, du, x_edges))
         angle = np.arctan2(c_skew, c_sum)
         cos, sin = np.cos(angle), np.sin(angle)
