@@ -173,9 +173,10 @@ def arap_flatten(vertices: np.ndarray, faces: np.ndarray, init_uv: np.ndarray, i
         raise TraitError("degenerate mesh (zero-area triangles)")
     # clamp: obtuse triangles give negative cotangents, which can make the Laplacian indefinite
     cots = np.clip(_cotangents(local), 1e-3, 1e3)
-    # edge (i, j) of corner k: i = k+1, j = k+2, weight cot_k / 2
-    ii = np.concatenate([faces[:, (k + 1) % 3] for k in range(3)])
-    jj = np.concatenate([faces[:, (k + 2) % 3] for k in range(3)])
+    # edge (i, j) of corner k: i = k+1 (its head), j = k+2 (its tail), weight cot_k / 2
+    heads = [faces[:, (k + 1) % 3] for k in range(3)]
+    tails = [faces[:, (k + 2) % 3] for k in range(3)]
+    ii, jj = np.concatenate(heads), np.concatenate(tails)
     ww = 0.5 * np.concatenate([cots[:, k] for k in range(3)])
     lap = coo_matrix((np.concatenate([ww, ww, -ww, -ww]),
                       (np.concatenate([ii, jj, ii, jj]), np.concatenate([ii, jj, jj, ii]))), shape=(n, n)).tocsr()
@@ -196,8 +197,6 @@ def arap_flatten(vertices: np.ndarray, faces: np.ndarray, init_uv: np.ndarray, i
     lap_fp = lap[free][:, np.flatnonzero(pinned)]
     x_edges = [local[:, (k + 1) % 3] - local[:, (k + 2) % 3] for k in range(3)]  # [F, 2] per corner
     scale = sum(float((w_k * (x_k ** 2).sum(axis=1)).sum()) for w_k, x_k in zip(cots.T, x_edges))
-    heads = [faces[:, (k + 1) % 3] for k in range(3)]
-    tails = [faces[:, (k + 2) % 3] for k in range(3)]
     energy_prev = np.inf
     energy = np.inf
     it = 0

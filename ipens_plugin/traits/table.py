@@ -364,10 +364,10 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
     others = [tid for tid in ids if organ_rule(label[tid]) != "leaf"]
     organ = {tid: points[instance == tid] for tid in ids}  # the grains' are read twice: noise, then rows
     rows: Dict[int, Dict[str, object]] = {}
-    bar = tqdm(total=len(ids), desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr)
     # the pool's threads start inside ieee_floats and keep its mode (a new thread takes its creator's floating-point
     # environment; one made outside would flush denormals where the trainer is imported, and cKDTree needs them)
-    with threadpool_limits(limits=BLAS_THREADS), ThreadPoolExecutor(organ_threads()) as pool:
+    with threadpool_limits(limits=BLAS_THREADS), ThreadPoolExecutor(organ_threads()) as pool, \
+            tqdm(total=len(ids), desc="ipens-traits", unit="instance", disable=not progress, file=sys.stderr) as bar:
 
         def measure(tids: List[int], noise: Optional[PlantNoise], grain_fits: Dict[int, Optional[EllipsoidFit]]) -> None:
             def one(tid: int) -> Dict[str, object]:
@@ -385,7 +385,6 @@ def traits_rows(points: np.ndarray, instance: np.ndarray, labels_by_id: Dict[int
         grain_fits = dict(zip(grain_ids, fit_plant_grains(grains, noise.sigma if noise else None, ELLIPSOID_MAX_MISFIT,
                                                           map_fn=pool.map)))
         measure(others, noise, grain_fits)
-    bar.close()
     for tid, given in (notes_by_id or {}).items():
         if given and tid in rows:
             rows[tid]["note"] = "; ".join(n for n in (given, rows[tid].get("note")) if n)
