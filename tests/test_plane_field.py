@@ -128,6 +128,26 @@ def test_trilinear_matches_grid_sample_on_a_box_grid() -> None:
     torch.testing.assert_close(grid.grad, reference_grid.grad, rtol=1e-5, atol=1e-6)
 
 
+def test_grid_gradient_split_by_slices_has_the_bits_of_one_thread() -> None:
+    """The grid's backward gives each thread its own z slices; every voxel still adds its points in point order."""
+    grid = torch.zeros(1, 1, 12, 7, 9)
+    positions = _points(5000, 1.2, seed=7)
+    positions[:, 2] = positions[:, 2].abs() * 0.8 - 0.7  # crowded low, as a plant's samples are
+    grad_out = torch.randn(5000, generator=torch.Generator().manual_seed(8)).numpy()
+    values, texels, weights = torch.empty(5000), torch.empty(5000, 3, 2, dtype=torch.int32), torch.empty(5000, 3, 2)
+    cpu_lookup._trilinear_forward(positions.numpy(), grid[0, 0].numpy(), values.numpy(), texels.numpy(),
+                                  weights.numpy())
+    one = np.zeros((12, 7, 9), np.float32)
+    cpu_lookup._trilinear_backward(grad_out, texels.numpy(), weights.numpy(), np.array([0, 12]), one)
+    bounds = cpu_lookup.z_bounds(texels[:, 2, 0].numpy(), 12, 3)
+    assert bounds[0] == 0 and bounds[-1] == 12 and np.all(np.diff(bounds) > 0)
+    lower = np.bincount(texels[:, 2, 0].numpy(), minlength=12)
+    assert max(lower[a:b].sum() for a, b in zip(bounds[:-1], bounds[1:])) < 0.5 * 5000  # balanced, not equal slices
+    split = np.zeros_like(one)
+    cpu_lookup._trilinear_backward(grad_out, texels.numpy(), weights.numpy(), bounds, split)
+    assert np.array_equal(one, split) and np.count_nonzero(one) > 100
+
+
 def test_density_offset_is_the_box_grid_read_at_box_coordinates() -> None:
     box = torch.tensor([[0.0, -1.0, 2.0], [2.0, 3.0, 3.0]])
     encoding = SceneAndObjectEncoding((8,), (), channels=2, object_aabb=box, density_grid_resolution=6)

@@ -182,18 +182,34 @@ def _trilinear_forward(coords, grid, out, texels, weights):  # pragma: no cover 
                            + wy1 * (wx0 * grid[z1, y1, x0] + wx1 * grid[z1, y1, x1])))
 
 
-@numba.njit(fastmath=_FASTMATH, cache=True)
-def _trilinear_backward(grad_out, texels, weights, grad_grid):  # pragma: no cover - numba
-    """grad_grid [D, H, W] += the scatter of grad_out [P] to each point's eight corners (one thread: few points)."""
-    for i in range(grad_out.shape[0]):
-        for k in range(2):
-            z = texels[i, 2, k]
-            gz = grad_out[i] * weights[i, 2, k]
-            for j in range(2):
-                y = texels[i, 1, j]
-                gy = gz * weights[i, 1, j]
-                grad_grid[z, y, texels[i, 0, 0]] += gy * weights[i, 0, 0]
-                grad_grid[z, y, texels[i, 0, 1]] += gy * weights[i, 0, 1]
+@numba.njit(parallel=True, fastmath=_FASTMATH, cache=True)
+def _trilinear_backward(grad_out, texels, weights, z_bounds, grad_grid):  # pragma: no cover - numba
+    """grad_grid [D, H, W] += the scatter of grad_out [P] to each point's eight corners.
+
+    Task t owns the grid's slices z_bounds[t] <= z < z_bounds[t + 1] and scatters, in point order, only the corners
+    that fall in them: no two tasks write one voxel, and each voxel adds its points in the same order however many
+    tasks there are, so the gradient is bit-identical to one thread's (a test compares them)."""
+    for t in numba.prange(len(z_bounds) - 1):
+        z_lo, z_hi = z_bounds[t], z_bounds[t + 1]
+        for i in range(grad_out.shape[0]):
+            for k in range(2):
+                z = texels[i, 2, k]
+                if z < z_lo or z >= z_hi:
+                    continue
+                gz = grad_out[i] * weights[i, 2, k]
+                for j in range(2):
+                    y = texels[i, 1, j]
+                    gy = gz * weights[i, 1, j]
+                    grad_grid[z, y, texels[i, 0, 0]] += gy * weights[i, 0, 0]
+                    grad_grid[z, y, texels[i, 0, 1]] += gy * weights[i, 0, 1]
+
+
+def z_bounds(z_texels: np.ndarray, depth: int, tasks: int) -> np.ndarray:
+    """Slice bounds [tasks + 1] that give each of `tasks` tasks about as many of the points' lower z texels
+    (a plant's samples crowd some heights, so equal slice counts would leave a thread idle)."""
+    cumulative = np.cumsum(np.bincount(z_texels, minlength=depth))
+    cuts = np.searchsorted(cumulative, len(z_texels) * np.arange(1, tasks) / tasks) + 1
+    return np.concatenate([[0], np.minimum(cuts, depth), [depth]]).astype(np.int64)
 
 
 @contextmanager
@@ -276,8 +292,10 @@ class _Trilinear(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor) -> Tuple[Tensor, None]:
         texels, weights = ctx.saved_tensors
         grad_grid = torch.zeros(ctx.grid_shape)
-        _trilinear_backward(grad_out.reshape(-1).contiguous().numpy(), texels.numpy(), weights.numpy(),
-                            grad_grid[0, 0].numpy())
+        with _launch():
+            bounds = z_bounds(texels[:, 2, 0].numpy(), ctx.grid_shape[2], numba.get_num_threads())
+            _trilinear_backward(grad_out.reshape(-1).contiguous().numpy(), texels.numpy(), weights.numpy(), bounds,
+                                grad_grid[0, 0].numpy())
         return grad_grid, None
 
 
