@@ -12,8 +12,10 @@ Prints:
   per folder, the methods used, and how many leaves curled tightly enough to be measured again at a finer voxel;
 - the time of the whole trait table per plant (target <= 15 s);
 - consistency: the median |relative change| of area, length and width of every such leaf at 50 % and
-  25 % random subsampling (targets 3 % and 6 %) and with 1 mm Gaussian noise per coordinate (3 %), also by the
-  leaf's size (its points), with the signed median beside it;
+  25 % random subsampling (targets 3 % and 6 %) and with 1 mm Gaussian noise per coordinate (3 %), over
+  `--draws` independent draws of every leaf (pooled; each draw's own medians beside them: one draw's median moved
+  by up to 2 points from draw to draw, 1 mm noise area 3.7 % in one and 5.8 % in the next), also by the leaf's
+  size (its points), with the signed median beside it;
 - the two labellings of tomato and cucumber: organs labelled alike (point-set IoU >= 0.9) must agree
   within 5 %; organs that differ (a cucumber leaf with and without its petiole) are listed apart;
 - with `--plots DIR`: the worst leaves (points, chart mesh, flattened points) as PNGs.
@@ -108,45 +110,60 @@ def coverage_and_time(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]]) -> 
     return rows_by_plant
 
 
+def finite_abs(changes: List[float]) -> np.ndarray:
+    """|changes| without the leaves that lost a value."""
+    c = np.abs(np.asarray(changes, dtype=np.float64))
+    return c[np.isfinite(c)]
+
+
 def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_plant: Dict[str, Dict[int, dict]],
-                seed: int) -> List[Tuple[float, str, int, str]]:
-    """Median changes under subsampling and noise; returns (worst change, plant, id, case) per leaf."""
-    rng = np.random.default_rng(seed)
+                seed: int, draws: int) -> List[Tuple[float, str, int, str]]:
+    """Median changes under subsampling and noise, pooled over `draws` draws of every leaf (draw d from seed + d);
+    returns (worst change, plant, id, case) per leaf and draw."""
     cases = {"50 % subsample": (0.5, 0.0, 0.03), "25 % subsample": (0.25, 0.0, 0.06), "1 mm noise": (1.0, NOISE_MM, 0.03)}
-    signed = {c: {t: [] for t in TRAITS} for c in cases}  # b / a - 1 per leaf; the medians below read |.|
+    signed = {c: {t: [] for t in TRAITS} for c in cases}  # b / a - 1 per leaf and draw; the medians below read |.|
+    per_draw = {c: {t: [] for t in TRAITS} for c in cases}  # each draw's median |change|
     sizes = {c: [] for c in cases}
     lost = collections.Counter()
     worst: List[Tuple[float, str, int, str]] = []
-    for name, (_, pts, ids) in plants.items():
-        for tid, full in rows_by_plant[name].items():
-            if full["label"] != "leaf" or full["n_points"] < MIN_LEAF_POINTS or not has_values(full):
-                continue
-            organ = pts[ids == tid]
-            for case, (keep, noise, _) in cases.items():
-                sub = organ[rng.random(len(organ)) < keep] if keep < 1 else organ
-                if noise:
-                    sub = sub + rng.normal(scale=noise, size=sub.shape)
-                row = compute_traits(sub, "leaf", "mm", tid)
-                lost[case] += not has_values(row)
-                sizes[case].append(len(organ))
-                worst_here = 0.0
-                for t in TRAITS:
-                    c = rel_change(full, row, t, signed=True)
-                    signed[case][t].append(c)
-                    worst_here = max(worst_here, abs(c) if np.isfinite(c) else np.inf)
-                worst.append((worst_here, name, tid, case))
-    print("\nconsistency: median |relative change| against the full leaf (90th percentile), leaves with values")
+    for draw in range(draws):
+        rng = np.random.default_rng(seed + draw)
+        start = {c: len(signed[c]["area"]) for c in cases}
+        for name, (_, pts, ids) in plants.items():
+            for tid, full in rows_by_plant[name].items():
+                if full["label"] != "leaf" or full["n_points"] < MIN_LEAF_POINTS or not has_values(full):
+                    continue
+                organ = pts[ids == tid]
+                for case, (keep, noise, _) in cases.items():
+                    sub = organ[rng.random(len(organ)) < keep] if keep < 1 else organ
+                    if noise:
+                        sub = sub + rng.normal(scale=noise, size=sub.shape)
+                    row = compute_traits(sub, "leaf", "mm", tid)
+                    lost[case] += not has_values(row)
+                    sizes[case].append(len(organ))
+                    worst_here = 0.0
+                    for t in TRAITS:
+                        c = rel_change(full, row, t, signed=True)
+                        signed[case][t].append(c)
+                        worst_here = max(worst_here, abs(c) if np.isfinite(c) else np.inf)
+                    worst.append((worst_here, name, tid, case))
+        for case in cases:
+            for t in TRAITS:
+                per_draw[case][t].append(float(np.median(finite_abs(signed[case][t][start[case]:]))))
+    print(f"\nconsistency: median |relative change| against the full leaf (90th percentile), leaves with values, "
+          f"{draws} draw(s) of every leaf pooled (seeds {seed}-{seed + draws - 1})")
     for case, (_, _, target) in cases.items():
         parts = []
         hit = True
         for t in TRAITS:
-            c = np.abs(np.asarray(signed[case][t]))
-            c = c[np.isfinite(c)]
+            c = finite_abs(signed[case][t])
             med = float(np.median(c)) if len(c) else np.nan
             hit &= med <= target
             parts.append(f"{t} {med:6.2%} ({np.percentile(c, 90):6.1%})")
         print(f"  {case:15s} n={len(signed[case]['area']):4d} lost values {lost[case]:3d}  " + "  ".join(parts)
               + f"   target <= {target:.0%}: {'met' if hit else 'MISSED'}")
+        print(f"  {'':15s} each draw: " + "  ".join(
+            f"{t} " + " / ".join(f"{m:.2%}" for m in per_draw[case][t]) for t in TRAITS))
     print("  by the full leaf's points: median |change| (signed median)")
     for case in cases:
         n = np.asarray(sizes[case])
@@ -264,6 +281,7 @@ def main() -> None:
     parser.add_argument("--plots", type=Path, default=None, help="write PNGs of the worst leaves here")
     parser.add_argument("--n-plots", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--draws", type=int, default=3, help="independent draws of every leaf's subsamples and noise")
     args = parser.parse_args()
     data = args.data.resolve()
     if not data.is_dir():
@@ -279,7 +297,7 @@ def main() -> None:
     rows_by_plant = coverage_and_time(plants)
     labellings(plants, rows_by_plant)
     if not args.no_consistency:
-        worst = consistency(plants, rows_by_plant, args.seed)
+        worst = consistency(plants, rows_by_plant, args.seed, args.draws)
         if args.plots:
             plot_worst(plants, worst, args.plots, args.n_plots)
 
