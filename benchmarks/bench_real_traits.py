@@ -34,6 +34,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 from ipens_plugin.traits.preprocess import config_for
 from ipens_plugin.traits.table import compute_traits, traits_rows
@@ -126,27 +127,26 @@ def consistency(plants: Dict[str, Tuple[str, np.ndarray, np.ndarray]], rows_by_p
     sizes = {c: [] for c in cases}
     lost = collections.Counter()
     worst: List[Tuple[float, str, int, str]] = []
+    leaves = [(name, tid, full, pts[ids == tid]) for name, (_, pts, ids) in plants.items()
+              for tid, full in rows_by_plant[name].items()
+              if full["label"] == "leaf" and full["n_points"] >= MIN_LEAF_POINTS and has_values(full)]
     for draw in range(draws):
         rng = np.random.default_rng(seed + draw)
         start = {c: len(signed[c]["area"]) for c in cases}
-        for name, (_, pts, ids) in plants.items():
-            for tid, full in rows_by_plant[name].items():
-                if full["label"] != "leaf" or full["n_points"] < MIN_LEAF_POINTS or not has_values(full):
-                    continue
-                organ = pts[ids == tid]
-                for case, (keep, noise, _) in cases.items():
-                    sub = organ[rng.random(len(organ)) < keep] if keep < 1 else organ
-                    if noise:
-                        sub = sub + rng.normal(scale=noise, size=sub.shape)
-                    row = compute_traits(sub, "leaf", "mm", tid)
-                    lost[case] += not has_values(row)
-                    sizes[case].append(len(organ))
-                    worst_here = 0.0
-                    for t in TRAITS:
-                        c = rel_change(full, row, t, signed=True)
-                        signed[case][t].append(c)
-                        worst_here = max(worst_here, abs(c) if np.isfinite(c) else np.inf)
-                    worst.append((worst_here, name, tid, case))
+        for name, tid, full, organ in tqdm(leaves, desc=f"consistency, draw {draw + 1} of {draws}", unit="leaf"):
+            for case, (keep, noise, _) in cases.items():
+                sub = organ[rng.random(len(organ)) < keep] if keep < 1 else organ
+                if noise:
+                    sub = sub + rng.normal(scale=noise, size=sub.shape)
+                row = compute_traits(sub, "leaf", "mm", tid)
+                lost[case] += not has_values(row)
+                sizes[case].append(len(organ))
+                worst_here = 0.0
+                for t in TRAITS:
+                    c = rel_change(full, row, t, signed=True)
+                    signed[case][t].append(c)
+                    worst_here = max(worst_here, abs(c) if np.isfinite(c) else np.inf)
+                worst.append((worst_here, name, tid, case))
         for case in cases:
             for t in TRAITS:
                 per_draw[case][t].append(float(np.median(finite_abs(signed[case][t][start[case]:]))))
@@ -283,6 +283,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--draws", type=int, default=3, help="independent draws of every leaf's subsamples and noise")
     args = parser.parse_args()
+    if args.draws < 1:
+        sys.exit(f"bench_real_traits: --draws must be at least 1 (got {args.draws})")
     data = args.data.resolve()
     if not data.is_dir():
         sys.exit(f"bench_real_traits: no development set at {data} (pass --data; see docs/traits.md)")
