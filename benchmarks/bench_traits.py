@@ -4,7 +4,9 @@ Organs come from `ipens_plugin.synth.organs` (rice and wheat leaves, rice grains
 stems), sampled area-uniformly at DENSITY points per cm^2. Prints, for each trait, the median
 absolute relative error and R^2 against truth, clean and with realistic noise (isotropic Gaussian
 jitter of sigma = 1 mm on every coordinate, and 20 % of the points dropped on one side: 40 % of
-the points on one half, split by a random horizontal plane through the centroid), then the time
+the points on one half, split by a random horizontal plane through the centroid), over `--draws` independent draws
+of the organs and their samples (3 by default, pooled; each draw's median beside the targeted traits: a median over
+38 grains and spikes read 12 % with `--seed 0` and 19 % with `--seed 3`), then the time
 for one plant of 40 grains, 6 leaves and 3 stems. Every figure comes from `traits_rows` on a labelled cloud of a
 whole plant (`--plants`, 4 by default), as `ipens-traits` computes it, so the grains take their plant's noise: the
 leaves' with 7-8 grains a plant, the grains' joint one with `--plants 1` (30 grains, as on one panicle).
@@ -111,21 +113,38 @@ def run(organs: List[og.OrganMesh], rng: np.random.Generator, noisy: bool,
     return pairs
 
 
-def report(pairs: Dict[str, Tuple[list, list]], label: str) -> Dict[str, Dict[str, float]]:
+def draw_rng(seed: int, draw: int, stream: int) -> np.random.Generator:
+    """Stream `stream` of draw `draw`: draw 0 keeps the bench's single-draw seeds (seed + stream), so its figures
+    are those of earlier runs; later draws take independent streams."""
+    return np.random.default_rng(seed + stream if draw == 0 else [seed, draw, stream])
+
+
+def median_rel_error(pred: np.ndarray, true: np.ndarray) -> float:
+    """Median |pred / true - 1| over the organs with a value."""
+    ok = np.isfinite(pred)
+    return float(np.median(np.abs(pred[ok] / true[ok] - 1.0))) if ok.any() else np.nan
+
+
+def report(draws: List[Dict[str, Tuple[list, list]]], label: str) -> Dict[str, Dict[str, float]]:
+    """Median |relative error|, R^2 and RMSE per trait over the pooled draws; each draw's median beside the
+    targeted ones (a median over 38 grains and spikes moves by points from one draw of the organs to the next)."""
     print(f"\n{label}")
     print(f"  {'trait':30s} {'n':>3s} {'med|rel|':>9s} {'R2':>7s} {'RMSE':>8s} {'missing':>7s}  target")
     out = {}
-    for name, (pred, true) in pairs.items():
-        pred_a, true_a = np.asarray(pred), np.asarray(true)
+    for name in draws[0]:
+        pred_a = np.concatenate([d[name][0] for d in draws]).astype(np.float64)
+        true_a = np.concatenate([d[name][1] for d in draws]).astype(np.float64)
         ok = np.isfinite(pred_a)
         err = trait_errors(pred_a[ok], true_a[ok])
-        med = float(np.median(np.abs(pred_a[ok] / true_a[ok] - 1.0))) if ok.any() else np.nan
+        med = median_rel_error(pred_a, true_a)
         out[name] = {"median": med, "r2": err["r2"]}
         target = TARGETS.get(name)
         verdict = ""
         if target:
             hit = med <= target[0] and err["r2"] >= target[1] and ok.all()
             verdict = f"<= {target[0]:.0%}, R2 >= {target[1]}: {'met' if hit else 'MISSED'}"
+            if len(draws) > 1:
+                verdict += "; each draw " + " / ".join(f"{median_rel_error(*map(np.asarray, d[name])):.2%}" for d in draws)
         print(f"  {name:30s} {len(pred_a):3d} {med:9.2%} {err['r2']:7.3f} {err['rmse']:8.4f} {int((~ok).sum()):7d}  {verdict}")
     return out
 
@@ -254,19 +273,25 @@ def main() -> None:
     parser.add_argument("--cases", nargs="+", default=list(REALISTIC_CASES), choices=REALISTIC_CASES)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plants", type=int, default=N_PLANTS, help="plants the organs are dealt to")
+    parser.add_argument("--draws", type=int, default=3,
+                        help="independent draws of the organs and their samples in the clean and noisy passes, pooled")
     args = parser.parse_args()
-    rng = np.random.default_rng(args.seed)
+    if args.draws < 1:
+        parser.error(f"--draws must be at least 1 (got {args.draws})")
     if args.only_realistic:
         realistic(args, np.random.default_rng(args.seed + 4))
         return
-    organs = build_organs(args, rng)
     t0 = time.perf_counter()
-    clean = report(run(organs, np.random.default_rng(args.seed + 1), noisy=False, n_plants=args.plants),
-                   f"clean surface samples ({DENSITY:.0f} pts/cm^2), {args.plants} plants")
-    noisy = report(run(organs, np.random.default_rng(args.seed + 2), noisy=True, n_plants=args.plants),
-                   f"noisy: {JITTER_CM * 10:.0f} mm jitter, {DROP_FRACTION:.0%} dropped on one side, "
-                   f"{args.plants} plants")
-    print(f"\n  (both passes took {time.perf_counter() - t0:.1f} s)")
+    passes: Dict[str, List[Dict[str, Tuple[list, list]]]] = {"clean": [], "noisy": []}
+    for draw in range(args.draws):
+        organs = build_organs(args, draw_rng(args.seed, draw, 0))
+        passes["clean"].append(run(organs, draw_rng(args.seed, draw, 1), noisy=False, n_plants=args.plants))
+        passes["noisy"].append(run(organs, draw_rng(args.seed, draw, 2), noisy=True, n_plants=args.plants))
+    pooled = f"{args.draws} draw(s) of the organs pooled"
+    clean = report(passes["clean"], f"clean surface samples ({DENSITY:.0f} pts/cm^2), {args.plants} plants, {pooled}")
+    noisy = report(passes["noisy"], f"noisy: {JITTER_CM * 10:.0f} mm jitter, {DROP_FRACTION:.0%} dropped on one side, "
+                   f"{args.plants} plants, {pooled}")
+    print(f"\n  (the passes took {time.perf_counter() - t0:.1f} s)")
     print("\ndegradation (noisy - clean)")
     for name in clean:
         if name in noisy:
