@@ -90,21 +90,22 @@ def lanceolate_blade(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def test_width_over_shifted_grids_moves_less_when_the_leaf_is_halved(monkeypatch: pytest.MonkeyPatch) -> None:
-    # one grid's widest slab depends on where its boundaries fall, which a half of the points moves
+    # one grid's widest slab depends on where its boundaries fall, which a half of the points moves; at 1500 points
+    # the 15 % window already averages that out (1.08 / 1.09 %), so the blade has 600 (20 slabs, a window of 3)
     changes = {}
     for phases in (1, surface.WIDTH_PHASES):
         monkeypatch.setattr(surface, "WIDTH_PHASES", phases)
         moved, errors = [], []
         for seed in range(12):
             rng = np.random.default_rng(seed)
-            pts = lanceolate_blade(1500, rng)
+            pts = lanceolate_blade(600, rng)
             width = slab_estimates(pts, pts, 0.0).width
             errors.append(width / 1.2 - 1.0)
             moved += [abs(slab_estimates(pts[rng.random(len(pts)) < 0.5], pts, 0.0).width / width - 1.0)
                       for _ in range(6)]
         changes[phases] = float(np.median(moved))
         assert abs(np.median(errors)) < 0.04
-    # one grid 1.35 %, four 1.23 % (1.37 / 1.08 % when every side was read at the level 0.9, not its sample's)
+    # one grid 2.10 %, four 1.54 % (at 1500 points and a tenth's window: 1.35 / 1.23 %)
     assert changes[surface.WIDTH_PHASES] < 0.95 * changes[1]
 
 

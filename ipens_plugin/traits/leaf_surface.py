@@ -66,7 +66,14 @@ MESH_NOISE_VOXELS = 1.5
 """Mesh vertices at least 1.5 sigma apart (see `smooth_sheet`)."""
 MESH_MIN_VERTICES = 150
 WIDTH_SLAB_POINTS = 30
-"""Mean points per width slab (3 to 50 slabs): a slab's side quantiles, and so its width, are then good to ~6 %."""
+"""Mean points per width slab (WIDTH_MIN_SLABS to 50 slabs): a slab's side quantiles, and so its width, are then good to
+~6 %."""
+WIDTH_MIN_SLABS = 5
+"""At least 5 width slabs: a leaf of few points (or a subsample of one) cut into 3 averaged each slab over a third of a
+tapering blade and read narrow; at a quarter of their points the real maize leaves of 200-499 points read a median
+9 % narrow so. With 5 slabs (7 or more points a side each) and the window below, real leaves' median width change at
+50 / 25 % of their points and with 1 mm noise went 3.0-3.5 / 6.9-7.1 / 3.6-3.8 % -> 2.8-2.9 / 4.4-5.0 / 3.3-3.7 %
+(two draws, docs/traits.md)."""
 AREA_SLAB_POINTS = 80
 """Mean points per area slab (3 to 50 slabs): the area sums every slab, so it takes fewer, fuller ones (on the real
 maize leaves finer slabs moved more when the leaf was subsampled: 45 points and at least 5 slabs gave a median area
@@ -74,9 +81,12 @@ change of 5.1 % at half the points, 80 points 4.6 %)."""
 MAX_SLAB_MIN_POINTS = 20
 """A slab is measured when it holds at least half its share of points, capped at 20 (dense leaves)."""
 MIN_SLAB_MIN_POINTS = 6
-WIDTH_SMOOTH_FRACTION = 0.1
-"""Running mean over a tenth of the width slabs before taking the widest: one slab's scatter does not set it,
-and the window keeps the peak of a tapering blade (a 9-of-50 median cut it by 2-4 %)."""
+WIDTH_SMOOTH_FRACTION = 0.15
+"""Running mean over 15 % of the width slabs before taking the widest: one slab's scatter does not set it (the widest
+of many noisy slabs reads wide), and the window keeps most of a tapering blade's peak (a 9-of-50 median cut it by
+2-4 %). Against a tenth: generated clean leaves read 0.9 -> 1.6 % (the peak a little flattened), noisy ones
+2.5 -> 1.4 %; a fifth flattened clean leaves to 2.3 %, and a quadratic (Savitzky-Golay) filter, which keeps a peak,
+scattered more on real leaves (25 % subsample: 5.5-6.1 % against 5.0 %)."""
 WIDTH_PHASES = 4
 """`width` is the mean over 4 slab grids, shifted by quarters of a slab: where a grid's boundaries fall is chance, and a
 subsampled leaf is cut elsewhere (real maize leaves, median width change at half the points 4.0 -> 3.3 %, at a
@@ -101,7 +111,7 @@ def slab_estimates(flat: np.ndarray, axis_uv: np.ndarray, sigma: float) -> Sheet
     Flat points [M, 2], slabs across the PCA axis of `axis_uv`; support: the unshifted width grid's measured share.
     """
     n = len(flat)
-    n_width = int(np.clip(n // WIDTH_SLAB_POINTS, 3, 50))
+    n_width = int(np.clip(n // WIDTH_SLAB_POINTS, WIDTH_MIN_SLABS, 50))
     min_width = int(np.clip(n // (2 * n_width), MIN_SLAB_MIN_POINTS, MAX_SLAB_MIN_POINTS))
     window = max(1, int(round(WIDTH_SMOOTH_FRACTION * n_width)))
     grids = [robust_section_widths(flat, axis_uv, sigma, n_sections=n_width, min_points=min_width,
