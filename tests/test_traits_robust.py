@@ -109,6 +109,19 @@ def test_width_over_shifted_grids_moves_less_when_the_leaf_is_halved(monkeypatch
     assert changes[surface.WIDTH_PHASES] < 0.95 * changes[1]
 
 
+def test_sparse_tapering_blade_is_cut_into_enough_width_slabs(monkeypatch: pytest.MonkeyPatch) -> None:
+    # 90 points hold 3 slabs of 30: each averages a third of the tapering blade, and the widest reads narrow
+    def median_error() -> float:
+        return float(np.median([slab_estimates(pts, pts, 0.0).width / 1.2 - 1.0
+                                for pts in (lanceolate_blade(90, np.random.default_rng(seed)) for seed in range(40))]))
+    at_least_5 = median_error()
+    monkeypatch.setattr(surface, "WIDTH_MIN_SLABS", 3)
+    at_least_3 = median_error()
+    # at least 5 slabs: +0.2 %; at least 3: -3.8 %
+    assert abs(at_least_5) < 0.015
+    assert at_least_3 < at_least_5 - 0.02
+
+
 def test_noisy_tapering_blade_area_is_not_read_large() -> None:
     # a 0.6-wide blade tapering to its tip under 1 mm noise: judged by its own noisy width, a slab was kept when it
     # read wide and counted by its points when it read narrow, and the area read a median 7 % large
