@@ -119,12 +119,6 @@ def draw_rng(seed: int, draw: int, stream: int) -> np.random.Generator:
     return np.random.default_rng(seed + stream if draw == 0 else [seed, draw, stream])
 
 
-def median_rel_error(pred: np.ndarray, true: np.ndarray) -> float:
-    """Median |pred / true - 1| over the organs with a value."""
-    ok = np.isfinite(pred)
-    return float(np.median(np.abs(pred[ok] / true[ok] - 1.0))) if ok.any() else np.nan
-
-
 def report(draws: List[Dict[str, Tuple[list, list]]], label: str) -> Dict[str, Dict[str, float]]:
     """Median |relative error|, R^2 and RMSE per trait over the pooled draws; each draw's median beside the
     targeted ones (a median over 38 grains and spikes moves by points from one draw of the organs to the next)."""
@@ -135,8 +129,8 @@ def report(draws: List[Dict[str, Tuple[list, list]]], label: str) -> Dict[str, D
         pred_a = np.concatenate([d[name][0] for d in draws]).astype(np.float64)
         true_a = np.concatenate([d[name][1] for d in draws]).astype(np.float64)
         ok = np.isfinite(pred_a)
-        err = trait_errors(pred_a[ok], true_a[ok])
-        med = median_rel_error(pred_a, true_a)
+        err = trait_errors(pred_a, true_a)
+        med = err["median_rel"]
         out[name] = {"median": med, "r2": err["r2"]}
         target = TARGETS.get(name)
         verdict = ""
@@ -144,7 +138,7 @@ def report(draws: List[Dict[str, Tuple[list, list]]], label: str) -> Dict[str, D
             hit = med <= target[0] and err["r2"] >= target[1] and ok.all()
             verdict = f"<= {target[0]:.0%}, R2 >= {target[1]}: {'met' if hit else 'MISSED'}"
             if len(draws) > 1:
-                verdict += "; each draw " + " / ".join(f"{median_rel_error(*map(np.asarray, d[name])):.2%}" for d in draws)
+                verdict += "; each draw " + " / ".join(f"{trait_errors(*d[name])['median_rel']:.2%}" for d in draws)
         print(f"  {name:30s} {len(pred_a):3d} {med:9.2%} {err['r2']:7.3f} {err['rmse']:8.4f} {int((~ok).sum()):7d}  {verdict}")
     return out
 
